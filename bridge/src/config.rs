@@ -1,0 +1,1 @@
+//! The one TOML configuration (see config/paper.toml).

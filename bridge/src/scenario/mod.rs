@@ -1,0 +1,3 @@
+//! The paper scenario in process (`flotilla simulate`): metrics, trajectory log and plots.
+
+pub mod cli;
