@@ -1,0 +1,1142 @@
+//! One boat's controller: the NASO observer with its RBF network (Eqs. 22-24), the barrier
+//! errors (Eq. 45), the kinematic law (Eq. 47), the tracking differentiator SOLTD (Eq. 48), the
+//! auxiliary dynamic system ADS (Eq. 44) and the dynamic law (Eq. 51); or the comparison law
+//! NADSC (Eq. 70). All as restored in `shared/spec/control-law.md`.
+//!
+//! Internal states (observer, weights, differentiator, ADS) have fast poles (r = 1/iota =
+//! 1000 1/s) and are integrated with RK4 on their own fixed step (`internal_step_s`, 1 ms),
+//! sub-stepping when the measurement period `dt_s` is longer (telemetry at 10-50 Hz, the force
+//! held over each period). Order inside [`Controller::step`] at a measurement time t_k:
+//!
+//! 1. check the inputs; compute z1 (Eq. 45) and alpha_k (Eq. 47) from the new measurement and
+//!    the neighbours' estimates, and check the barrier set;
+//! 2. integrate the internal states over `[t_{k-1}, t_k]`, the interval that ends now. The
+//!    sampled inputs (own pose, neighbours' poses and earth-frame velocities, reference) are
+//!    interpolated linearly between the two calls; each sub-step holds its end point's
+//!    measurement (observer) and alpha (Eq. 47 recomputed there, so the SOLTD sees a
+//!    continuous input and no steps), and its start point's h(zeta) and command tau_c, so the
+//!    ADS input `tau - tau_c` sees the held force against the command the law gives at that
+//!    instant. With `dt_s` equal to the internal step this is the plain discretisation
+//!    (new measurement held, ADS input of step k-1);
+//! 3. evaluate h(zeta) at t_k (with tau(t - dt) the force applied over the last interval) and
+//!    the dynamic law: tau_c, then tau = sat(tau_c). NADSC's `nu_r_dot` is the filter's mean
+//!    rate over the interval just integrated.
+//!
+//! Nothing here allocates after [`Controller::new`].
+
+use super::graph::BoatLinks;
+use super::math::{pose_diff, rotation, saturate, wrap_angle};
+use super::params::{ControllerParams, Law, MAX_NODES};
+use super::rbf::{HVec, PoseHistory, RbfLayer};
+use super::reference::Reference;
+use super::{Mat3, Vec3};
+use nalgebra::SMatrix;
+
+/// Network weights W_hat: one column per axis (surge, sway, yaw), one row per node.
+type WMat = SMatrix<f64, MAX_NODES, 3>;
+
+/// Longest measurement period one step integrates over (s); a longer gap is a link loss.
+pub const MAX_DT_S: f64 = 10.0;
+
+/// What a neighbour j tells boat i.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Neighbour {
+    /// Its measured pose eta_j [m, m, rad] (earth NED).
+    pub eta: Vec3,
+    /// Its observer's velocity estimate nu_hat_j [m/s, m/s, rad/s] (its body frame).
+    pub nu_hat: Vec3,
+    /// Its offset mu_j [m, m, rad].
+    pub mu: Vec3,
+    /// a_ij used in Eqs. 45 and 47 (normally the graph's weight, 1).
+    pub weight: f64,
+}
+
+/// One step's result.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ControlOutput {
+    /// tau_c before saturation [N, N, N m] (body frame).
+    pub tau_cmd: Vec3,
+    /// Saturated force: what must be applied [N, N, N m] (body frame).
+    pub tau: Vec3,
+    /// First error z1 (Eq. 45) [m, m, rad].
+    pub z1: Vec3,
+    /// max_l |z1_l| / k_b_l: below 1 inside the barrier set.
+    pub blf_ratio: f64,
+    /// Virtual control alpha (Eq. 47) [m/s, m/s, rad/s] (body frame).
+    pub alpha: Vec3,
+    /// Observer velocity estimate nu_hat [m/s, m/s, rad/s] (body frame).
+    pub nu_hat: Vec3,
+    /// Observer pose estimate eta_hat [m, m, rad] (heading continuous, not wrapped).
+    pub eta_hat: Vec3,
+    /// Network estimate of the lumped force f = W_hat^T h [N, N, N m] (body frame).
+    pub f_hat: Vec3,
+}
+
+/// Why a step or a construction failed. On a step error the caller applies its safe action.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ControlError {
+    /// An input (or a result) is NaN or infinite.
+    #[error("non-finite {what}")]
+    NonFinite {
+        /// Which input.
+        what: &'static str,
+    },
+    /// |z1_l| reached k_b_l: the barrier law is undefined there.
+    #[error("barrier broken on axis {axis}: |z1| = {z1} >= k_b = {k_b}")]
+    BarrierBroken {
+        /// 0-based axis (0 x, 1 y, 2 heading).
+        axis: usize,
+        /// The error z1_l.
+        z1: f64,
+        /// Its bound k_b_l.
+        k_b: f64,
+    },
+    /// A parameter or an argument breaks its rule.
+    #[error("bad parameter {key}: must be {rule}")]
+    BadParams {
+        /// Which parameter.
+        key: &'static str,
+        /// The rule it breaks.
+        rule: &'static str,
+    },
+}
+
+/// Internal states integrated by RK4.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct State {
+    eta_hat: Vec3,
+    nu_hat: Vec3,
+    w: WMat,
+    nu_r: Vec3,
+    nu_rd: Vec3,
+    beta: Vec3,
+}
+
+impl State {
+    /// `x * 0` is 0 for a finite x and NaN otherwise: one vectorisable sum instead of 42
+    /// branches.
+    fn is_finite(&self) -> bool {
+        let f = |v: &Vec3| v.iter().map(|x| x * 0.0).sum::<f64>();
+        let acc = f(&self.eta_hat)
+            + f(&self.nu_hat)
+            + f(&self.nu_r)
+            + f(&self.nu_rd)
+            + f(&self.beta)
+            + self.w.iter().map(|x| x * 0.0).sum::<f64>();
+        acc == 0.0
+    }
+}
+
+/// The states one RK4 stage works on: everything but W, which is carried as (a, q).
+#[derive(Debug, Clone, Copy)]
+struct Stage {
+    eta_hat: Vec3,
+    nu_hat: Vec3,
+    q: Vec3,
+    a: f64,
+    nu_r: Vec3,
+    nu_rd: Vec3,
+    beta: Vec3,
+}
+
+impl Stage {
+    #[inline(always)]
+    fn axpy(&self, k: &Stage, h: f64) -> Stage {
+        Stage {
+            eta_hat: self.eta_hat + k.eta_hat * h,
+            nu_hat: self.nu_hat + k.nu_hat * h,
+            q: self.q + k.q * h,
+            a: self.a + k.a * h,
+            nu_r: self.nu_r + k.nu_r * h,
+            nu_rd: self.nu_rd + k.nu_rd * h,
+            beta: self.beta + k.beta * h,
+        }
+    }
+}
+
+/// Inputs held over one integration interval (constant products precomputed).
+struct Held<'a> {
+    eta: &'a Vec3,
+    rot: &'a Mat3,
+    /// `Mbar^-1 tau`.
+    minv_tau: Vec3,
+    /// `Mbar^-1 (tau - tau_c)`, the ADS input.
+    minv_ads: Vec3,
+    alpha: &'a Vec3,
+    h: &'a HVec,
+}
+
+/// The boat's own inputs at one instant: pose, its rotation, the reference and the weights.
+struct Ends<'a> {
+    eta: &'a Vec3,
+    rot: &'a Mat3,
+    eta_d: &'a Vec3,
+    eta_d_dot: &'a Vec3,
+    a_i0: f64,
+    d_i: f64,
+}
+
+/// One boat's controller. A fixed setup (`new`) that is then stepped.
+#[derive(Debug, Clone)]
+pub struct Controller {
+    params: ControllerParams,
+    links: BoatLinks,
+    mu: Vec3,
+    mbar_inv: Mat3,
+    layer: RbfLayer,
+    history: PoseHistory,
+    /// Grid samples pushed into `history` since t = 0.
+    grid_index: u64,
+    state: State,
+    /// Force applied over the interval that ends at the next measurement.
+    tau_applied: Vec3,
+    /// tau_c of the last step (the ADS input is `tau_applied - tau_c_prev`).
+    tau_c_prev: Vec3,
+    /// h(zeta) at the last measurement time (used on the first sub-step).
+    h_prev: HVec,
+    /// The measured heading made continuous (the RBF input must not jump at +-pi).
+    psi_cont: f64,
+    /// The inputs of the last call (the start of the next interval), for interpolation.
+    prev: Option<Sample>,
+    /// Each neighbour's pose and earth-frame velocity `R(psi_j) nu_hat_j` at the last call,
+    /// in the links' order (sized once).
+    prev_neigh: Vec<(Vec3, Vec3)>,
+    /// The same at this call (scratch, swapped with `prev_neigh` after each call).
+    cur_neigh: Vec<(Vec3, Vec3)>,
+    time_s: f64,
+}
+
+/// A call's own inputs, kept for the interpolation over the next interval.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Sample {
+    /// Measured pose with the heading continuous.
+    eta: Vec3,
+    eta_d: Vec3,
+    eta_d_dot: Vec3,
+}
+
+impl Controller {
+    /// `links`: this boat's row of the graph; `mu`: its offset [m, m, rad]; `eta0`: its first
+    /// measured pose [m, m, rad] (earth NED). Initial state: `eta_hat = eta0`, everything else 0.
+    ///
+    /// # Errors
+    /// [`ControlError::BadParams`] if the parameters or the links are invalid,
+    /// [`ControlError::NonFinite`] if `mu` or `eta0` is.
+    pub fn new(
+        params: ControllerParams,
+        links: BoatLinks,
+        mu: Vec3,
+        eta0: Vec3,
+    ) -> Result<Self, ControlError> {
+        params.validate()?;
+        if !links.leader_weight.is_finite()
+            || links.leader_weight < 0.0
+            || links
+                .neighbours
+                .iter()
+                .any(|(_, w)| !w.is_finite() || *w < 0.0)
+        {
+            return Err(ControlError::BadParams {
+                key: "links",
+                rule: "weights finite and >= 0",
+            });
+        }
+        if links.a_id() <= 0.0 {
+            return Err(ControlError::BadParams {
+                key: "links",
+                rule: "hearing the leader or at least one boat",
+            });
+        }
+        if !finite(&mu) {
+            return Err(ControlError::NonFinite { what: "mu" });
+        }
+        if !finite(&eta0) {
+            return Err(ControlError::NonFinite { what: "eta0" });
+        }
+        let mbar_inv = params.mbar.try_inverse().ok_or(ControlError::BadParams {
+            key: "mbar",
+            rule: "finite and invertible",
+        })?;
+        let layer = RbfLayer::new(&params.rbf, &params.tau_max);
+        let history = PoseHistory::new(params.rbf.delay_s, params.internal_step_s, &eta0);
+        let h_prev = layer.eval(&eta0, &eta0, &eta0, &Vec3::zeros());
+        let n_neigh = links.neighbours.len();
+        Ok(Self {
+            params,
+            links,
+            mu,
+            mbar_inv,
+            layer,
+            history,
+            grid_index: 0,
+            state: State {
+                eta_hat: eta0,
+                nu_hat: Vec3::zeros(),
+                w: WMat::zeros(),
+                nu_r: Vec3::zeros(),
+                nu_rd: Vec3::zeros(),
+                beta: Vec3::zeros(),
+            },
+            tau_applied: Vec3::zeros(),
+            tau_c_prev: Vec3::zeros(),
+            h_prev,
+            psi_cont: eta0.z,
+            prev: None,
+            prev_neigh: vec![(Vec3::zeros(), Vec3::zeros()); n_neigh],
+            cur_neigh: vec![(Vec3::zeros(), Vec3::zeros()); n_neigh],
+            time_s: 0.0,
+        })
+    }
+
+    /// One control step.
+    ///
+    /// `eta_meas`: measured pose [m, m, rad] (earth NED; heading in any branch, it is made
+    /// continuous inside); `neighbours`: one per entry of `links().neighbours`, same order;
+    /// `reference`: the leader's eta_d and derivatives; `dt_s`: time since the previous call
+    /// (<= 10 s; 0 on the very first call, at t = 0, computes the initial output without
+    /// integrating anything). Over `[t - dt_s, t]` the inputs are interpolated between this
+    /// call and the last and the force set for that interval is held (module docs); the
+    /// returned `tau` is meant to be held until the next call.
+    ///
+    /// # Errors
+    /// - [`ControlError::NonFinite`] for a NaN or infinite input; nothing changes.
+    /// - [`ControlError::BadParams`] for a bad `dt_s`, a wrong number of neighbours, a negative
+    ///   weight or no link left; nothing changes.
+    /// - [`ControlError::BarrierBroken`] if some |z1_l| >= k_b_l: the observer and the network
+    ///   still advance (they do not depend on z1), the differentiator and the ADS hold, and the
+    ///   applied force is taken to be zero until [`Controller::set_applied`] says otherwise.
+    /// - [`ControlError::NonFinite`] `"internal state"` if the integration overflows (the
+    ///   state is rolled back) or `"tau_c"` if the command does; the applied force is then taken
+    ///   to be zero.
+    pub fn step(
+        &mut self,
+        eta_meas: &Vec3,
+        neighbours: &[Neighbour],
+        reference: &Reference,
+        dt_s: f64,
+    ) -> Result<ControlOutput, ControlError> {
+        if !finite(eta_meas) {
+            return Err(ControlError::NonFinite { what: "eta_meas" });
+        }
+        if !dt_s.is_finite() {
+            return Err(ControlError::NonFinite { what: "dt_s" });
+        }
+        if !(0.0..=MAX_DT_S).contains(&dt_s) {
+            return Err(ControlError::BadParams {
+                key: "dt_s",
+                rule: ">= 0 and <= 10 s",
+            });
+        }
+        if !(finite(&reference.eta_d)
+            && finite(&reference.eta_d_dot)
+            && finite(&reference.eta_d_ddot))
+        {
+            return Err(ControlError::NonFinite { what: "reference" });
+        }
+        if neighbours.len() != self.links.neighbours.len() {
+            return Err(ControlError::BadParams {
+                key: "neighbours",
+                rule: "one entry per link, in the links' order",
+            });
+        }
+        let mut d_i = 0.0;
+        for n in neighbours {
+            if !(finite(&n.eta) && finite(&n.nu_hat) && finite(&n.mu) && n.weight.is_finite()) {
+                return Err(ControlError::NonFinite { what: "neighbour" });
+            }
+            if n.weight < 0.0 {
+                return Err(ControlError::BadParams {
+                    key: "neighbour.weight",
+                    rule: ">= 0",
+                });
+            }
+            d_i += n.weight;
+        }
+        let a_i0 = self.links.leader_weight;
+        let a_id = d_i + a_i0;
+        if a_id <= 0.0 {
+            return Err(ControlError::BadParams {
+                key: "neighbour.weight",
+                rule: "leaving the leader or at least one link",
+            });
+        }
+
+        // Continuous heading: the RBF input and eta_hat's heading never jump by 2 pi.
+        let psi = self.psi_cont + wrap_angle(eta_meas.z - self.psi_cont);
+        let eta = Vec3::new(eta_meas.x, eta_meas.y, psi);
+        let rot = rotation(psi);
+
+        // Eq. 45 and Eq. 47 at t_k from the new measurement.
+        let ends = Ends {
+            eta: &eta,
+            rot: &rot,
+            eta_d: &reference.eta_d,
+            eta_d_dot: &reference.eta_d_dot,
+            a_i0,
+            d_i,
+        };
+        for (c, n) in self.cur_neigh.iter_mut().zip(neighbours) {
+            *c = (n.eta, rotation(n.eta.z) * n.nu_hat);
+        }
+        let (z1, alpha_in_set) = self.kinematic(
+            &ends,
+            self.cur_neigh
+                .iter()
+                .zip(neighbours)
+                .map(|(c, n)| (c.0, c.1, n.mu, n.weight)),
+        );
+        let k_b = self.params.gains.k_b;
+        let mut blf_ratio: f64 = 0.0;
+        let mut broken = None;
+        for l in 0..3 {
+            let ratio = z1[l].abs() / k_b[l];
+            blf_ratio = blf_ratio.max(ratio);
+            if ratio >= 1.0 && broken.is_none() {
+                broken = Some(l);
+            }
+        }
+        let alpha = match (broken, alpha_in_set) {
+            (None, Some(a)) => a,
+            _ => self.state.nu_r,
+        };
+
+        let saved = self.state;
+        if dt_s > 0.0 {
+            self.integrate(&ends, &alpha, neighbours, broken.is_some(), dt_s);
+        }
+        if !self.state.is_finite() {
+            self.state = saved;
+            return Err(ControlError::NonFinite {
+                what: "internal state",
+            });
+        }
+        self.psi_cont = psi;
+        self.prev = Some(Sample {
+            eta,
+            eta_d: reference.eta_d,
+            eta_d_dot: reference.eta_d_dot,
+        });
+        std::mem::swap(&mut self.prev_neigh, &mut self.cur_neigh);
+
+        if let Some(axis) = broken {
+            // The law is undefined outside the barrier set: hold the differentiator and the ADS,
+            // keep the observer, and assume the caller applies nothing.
+            self.state.nu_r = saved.nu_r;
+            self.state.nu_rd = saved.nu_rd;
+            self.state.beta = saved.beta;
+            let (d1, d2) = self.history.delayed();
+            self.h_prev = self.layer.eval(&eta, d1, d2, &self.tau_applied);
+            self.tau_applied = Vec3::zeros();
+            self.tau_c_prev = Vec3::zeros();
+            return Err(ControlError::BarrierBroken {
+                axis,
+                z1: z1[axis],
+                k_b: k_b[axis],
+            });
+        }
+
+        // h(zeta) at t_k: tau(t - dt) is the force applied over the interval just integrated.
+        let (d1, d2) = self.history.delayed();
+        let h = if self.params.network {
+            self.layer.eval(&eta, d1, d2, &self.tau_applied)
+        } else {
+            HVec::zeros()
+        };
+        let s = &self.state;
+        let f_hat = s.w.tr_mul(&h);
+        let tau_c = match self.params.law {
+            // Eq. 49 and Eq. 51.
+            Law::Proposed => self.proposed_tau_c(&f_hat),
+            Law::Nadsc => {
+                // Eq. 70: first-order filter, no ADS.
+                let z2 = s.nu_hat - s.nu_r;
+                let g = &self.params.gains;
+                // nu_r_dot is the rate the filter really moved over the interval just
+                // integrated. The point value (alpha_k - nu_r) / iota, with alpha_k held over an
+                // interval as long as iota, gives only 60 % of a ramping alpha's rate at 1 ms
+                // (RK4 factor 0.375 per step) and makes the figures depend on the step; the
+                // mean rate is exact for a ramp and reproduces the spec's continuous figures.
+                // At the first call the filter has not moved yet.
+                let nu_r_dot = if dt_s > 0.0 {
+                    (s.nu_r - saved.nu_r) / dt_s
+                } else {
+                    Vec3::zeros()
+                };
+                -g.k2.component_mul(&z2) + f_hat + self.params.mbar * nu_r_dot
+            }
+        };
+        if !finite(&tau_c) {
+            // The states are finite (checked above) and time has advanced: keep them, and
+            // assume the caller applies its safe action (nothing).
+            self.tau_applied = Vec3::zeros();
+            self.tau_c_prev = Vec3::zeros();
+            return Err(ControlError::NonFinite { what: "tau_c" });
+        }
+        let tau = if self.params.saturated {
+            saturate(&tau_c, &self.params.tau_max)
+        } else {
+            tau_c
+        };
+        self.h_prev = h;
+        self.tau_applied = tau;
+        self.tau_c_prev = tau_c;
+        Ok(ControlOutput {
+            tau_cmd: tau_c,
+            tau,
+            z1,
+            blf_ratio,
+            alpha,
+            nu_hat: s.nu_hat,
+            eta_hat: s.eta_hat,
+            f_hat,
+        })
+    }
+
+    /// Eq. 51 from the current states: `tau_c = -K2 z2 + W_hat^T h + Mbar (nu_rd - L1 beta)`,
+    /// `z2 = nu_hat - nu_r - beta` (Eq. 49); `f_hat = W_hat^T h`.
+    #[inline]
+    fn proposed_tau_c(&self, f_hat: &Vec3) -> Vec3 {
+        let g = &self.params.gains;
+        let s = &self.state;
+        let z2 = s.nu_hat - s.nu_r - s.beta;
+        -g.k2.component_mul(&z2)
+            + f_hat
+            + self.params.mbar * (s.nu_rd - g.l1.component_mul(&s.beta))
+    }
+
+    /// Eq. 45 (z1, heading differences wrapped) and Eq. 47 (alpha, with
+    /// `kappa = 2 a_id + d_i / 2` and `z3_l = z1_l / (k_b_l^2 - z1_l^2)`); alpha is `None`
+    /// outside the barrier set. `neigh` yields `(eta_j, R(psi_j) nu_hat_j, mu_j, a_ij)`.
+    #[inline]
+    fn kinematic(
+        &self,
+        at: &Ends<'_>,
+        neigh: impl Iterator<Item = (Vec3, Vec3, Vec3, f64)>,
+    ) -> (Vec3, Option<Vec3>) {
+        let g = &self.params.gains;
+        let eta = at.eta;
+        let mut z1 = (eta - at.eta_d - self.mu) * at.a_i0;
+        z1.z = at.a_i0 * wrap_angle(eta.z - at.eta_d.z - self.mu.z);
+        let mut neigh_vel = at.eta_d_dot * at.a_i0;
+        for (eta_j, vel_j, mu_j, w) in neigh {
+            let rel = pose_diff(eta, &eta_j) - (self.mu - mu_j);
+            let rel = Vec3::new(rel.x, rel.y, wrap_angle(rel.z));
+            z1 += rel * w;
+            neigh_vel += vel_j * w;
+        }
+        if (0..3).any(|l| z1[l].abs() >= g.k_b[l]) {
+            return (z1, None);
+        }
+        let a_id = at.d_i + at.a_i0;
+        let kappa = 2.0 * a_id + 0.5 * at.d_i;
+        let z3 = barrier_z3(&z1, &g.k_b);
+        let alpha =
+            at.rot.transpose() * ((-g.k1.component_mul(&z1) - z3 * kappa + neigh_vel) / a_id);
+        (z1, Some(alpha))
+    }
+
+    /// Integrate the internal states over the interval `[t_k - dt_s, t_k]` that ends at this
+    /// call, in `n = ceil(dt_s / internal_step_s)` equal sub-steps. The sampled inputs (the
+    /// boat's pose, the neighbours' poses and earth-frame velocities, the reference) are
+    /// interpolated linearly between the last call's and this call's values (first-order
+    /// hold: both ends are known now), and each sub-step holds the inputs of its end point
+    /// (the observer's measurement, alpha of Eq. 47 recomputed there for the SOLTD) and of its
+    /// start point (h(zeta) and the command tau_c that the ADS compares with the applied
+    /// force). With `n = 1` this is the plain discretisation: new measurement and alpha held,
+    /// ADS input `tau - tau_c` of the last call.
+    fn integrate(
+        &mut self,
+        end: &Ends<'_>,
+        alpha_end: &Vec3,
+        neighbours: &[Neighbour],
+        broken: bool,
+        dt_s: f64,
+    ) {
+        let step = self.params.internal_step_s;
+        let n_sub = (dt_s / step - 1e-9).ceil().max(1.0) as u64;
+        let hs = dt_s / n_sub as f64;
+        let tau = self.tau_applied;
+        let minv_tau = self.mbar_inv * tau;
+        let start = self.prev.unwrap_or(Sample {
+            eta: *end.eta,
+            eta_d: *end.eta_d,
+            eta_d_dot: *end.eta_d_dot,
+        });
+        let has_prev = self.prev.is_some();
+        // The pose at fraction `s` of the interval (heading continuous: `end.eta` was made
+        // continuous against `start.eta`).
+        let pose_at = |s: f64| start.eta + (end.eta - start.eta) * s;
+        let mut h = self.h_prev;
+        let mut minv_ads = self.mbar_inv * (tau - self.tau_c_prev);
+        for k in 0..n_sub {
+            if k > 0 {
+                let eta_s = pose_at(k as f64 / n_sub as f64);
+                if self.params.network {
+                    let (d1, d2) = self.history.delayed();
+                    h = self.layer.eval(&eta_s, d1, d2, &tau);
+                }
+                if self.params.law == Law::Proposed {
+                    let f_hat = self.state.w.tr_mul(&h);
+                    minv_ads = self.mbar_inv * (tau - self.proposed_tau_c(&f_hat));
+                }
+            }
+            let (eta_e, rot_e, alpha_e);
+            if k + 1 == n_sub {
+                eta_e = *end.eta;
+                rot_e = *end.rot;
+                alpha_e = *alpha_end;
+            } else {
+                let s = (k + 1) as f64 / n_sub as f64;
+                eta_e = pose_at(s);
+                rot_e = rotation(eta_e.z);
+                alpha_e = if broken {
+                    *alpha_end
+                } else {
+                    let eta_d = start.eta_d + pose_diff(end.eta_d, &start.eta_d) * s;
+                    let eta_d_dot = start.eta_d_dot + (end.eta_d_dot - start.eta_d_dot) * s;
+                    let at = Ends {
+                        eta: &eta_e,
+                        rot: &rot_e,
+                        eta_d: &eta_d,
+                        eta_d_dot: &eta_d_dot,
+                        a_i0: end.a_i0,
+                        d_i: end.d_i,
+                    };
+                    let neigh = self
+                        .prev_neigh
+                        .iter()
+                        .zip(&self.cur_neigh)
+                        .zip(neighbours)
+                        .map(|((p, c), n)| {
+                            let (eta0, vel0) = if has_prev { *p } else { *c };
+                            (
+                                eta0 + pose_diff(&c.0, &eta0) * s,
+                                vel0 + (c.1 - vel0) * s,
+                                n.mu,
+                                n.weight,
+                            )
+                        });
+                    // Between two poses inside the barrier set the interpolated error is
+                    // inside too (z1 is affine in the poses); hold nu_r if rounding says not.
+                    self.kinematic(&at, neigh).1.unwrap_or(self.state.nu_r)
+                };
+            }
+            let held = Held {
+                eta: &eta_e,
+                rot: &rot_e,
+                minv_tau,
+                minv_ads,
+                alpha: &alpha_e,
+                h: &h,
+            };
+            self.rk4(&held, hs);
+            self.time_s += hs;
+            self.advance_history(&eta_e);
+        }
+    }
+
+    /// Push the held pose for every grid point passed (the grid is `internal_step_s` from 0).
+    fn advance_history(&mut self, eta: &Vec3) {
+        let step = self.params.internal_step_s;
+        let target = ((self.time_s / step) + 1e-6).floor() as u64;
+        if target <= self.grid_index {
+            return;
+        }
+        let pushes = target - self.grid_index;
+        if pushes as usize >= self.history.capacity() {
+            self.history.fill(eta);
+        } else {
+            for _ in 0..pushes {
+                self.history.push(eta);
+            }
+        }
+        self.grid_index = target;
+    }
+
+    /// One RK4 step of all internal states. The weight law is linear with h held, so
+    /// `W(t) = a(t) W0 + h q(t)^T` with `a_dot = -k_w a`, `q_dot = gamma p - k_w q` (a(0) = 1,
+    /// q(0) = 0) and `W^T h = a W0^T h + |h|^2 q`: RK4 on (a, q) is RK4 on W exactly, at the cost
+    /// of four scalars instead of 9 x 3 per stage.
+    fn rk4(&mut self, held: &Held<'_>, hs: f64) {
+        let st = &self.state;
+        let c0 = st.w.tr_mul(held.h);
+        let hh = held.h.norm_squared();
+        let s0 = Stage {
+            eta_hat: st.eta_hat,
+            nu_hat: st.nu_hat,
+            q: Vec3::zeros(),
+            a: 1.0,
+            nu_r: st.nu_r,
+            nu_rd: st.nu_rd,
+            beta: st.beta,
+        };
+        let k1 = self.deriv(&s0, held, &c0, hh);
+        let k2 = self.deriv(&s0.axpy(&k1, hs / 2.0), held, &c0, hh);
+        let k3 = self.deriv(&s0.axpy(&k2, hs / 2.0), held, &c0, hh);
+        let k4 = self.deriv(&s0.axpy(&k3, hs), held, &c0, hh);
+        let sixth = hs / 6.0;
+        let comb = |x0: &Vec3, a: &Vec3, b: &Vec3, c: &Vec3, d: &Vec3| {
+            x0 + (a + (b + c) * 2.0 + d) * sixth
+        };
+        let st = &mut self.state;
+        st.eta_hat = comb(
+            &s0.eta_hat,
+            &k1.eta_hat,
+            &k2.eta_hat,
+            &k3.eta_hat,
+            &k4.eta_hat,
+        );
+        st.nu_hat = comb(&s0.nu_hat, &k1.nu_hat, &k2.nu_hat, &k3.nu_hat, &k4.nu_hat);
+        st.nu_r = comb(&s0.nu_r, &k1.nu_r, &k2.nu_r, &k3.nu_r, &k4.nu_r);
+        st.nu_rd = comb(&s0.nu_rd, &k1.nu_rd, &k2.nu_rd, &k3.nu_rd, &k4.nu_rd);
+        st.beta = comb(&s0.beta, &k1.beta, &k2.beta, &k3.beta, &k4.beta);
+        if self.params.network {
+            let q = comb(&s0.q, &k1.q, &k2.q, &k3.q, &k4.q);
+            let a = 1.0 + (k1.a + (k2.a + k3.a) * 2.0 + k4.a) * sixth;
+            st.w = st.w * a + held.h * q.transpose();
+        }
+    }
+
+    /// Right-hand side of Eqs. 22-24 (observer and weights, in the (a, q) form of
+    /// [`Controller::rk4`]), 48 (SOLTD) or the NADSC filter, and 44 (ADS), inputs held.
+    #[inline(always)]
+    fn deriv(&self, s: &Stage, held: &Held<'_>, c0: &Vec3, hh: f64) -> Stage {
+        let g = &self.params.gains;
+        let mut eta_tilde = s.eta_hat - held.eta;
+        eta_tilde.z = wrap_angle(eta_tilde.z);
+        let p = held.rot.transpose() * eta_tilde;
+        let f_hat = c0 * s.a + s.q * hh;
+        let eta_hat_dot = held.rot * s.nu_hat - g.k_o1.component_mul(&eta_tilde);
+        let nu_hat_dot = held.minv_tau - self.mbar_inv * (f_hat + g.k_o2.component_mul(&p));
+        let (q_dot, a_dot) = if self.params.network {
+            (p * g.gamma - s.q * g.k_w, -g.k_w * s.a)
+        } else {
+            (Vec3::zeros(), 0.0)
+        };
+        let (nu_r_dot, nu_rd_dot, beta_dot) = match self.params.law {
+            Law::Proposed => {
+                let r = 1.0 / g.iota_s;
+                (
+                    s.nu_rd,
+                    -(s.nu_r - held.alpha) * (r * r) - s.nu_rd * (2.0 * r),
+                    -g.l1.component_mul(&s.beta) + held.minv_ads,
+                )
+            }
+            Law::Nadsc => (
+                (held.alpha - s.nu_r) / g.iota_s,
+                Vec3::zeros(),
+                Vec3::zeros(),
+            ),
+        };
+        Stage {
+            eta_hat: eta_hat_dot,
+            nu_hat: nu_hat_dot,
+            q: q_dot,
+            a: a_dot,
+            nu_r: nu_r_dot,
+            nu_rd: nu_rd_dot,
+            beta: beta_dot,
+        }
+    }
+
+    /// Tell the controller what force was really applied over the interval up to the next
+    /// step (e.g. neutral during a hold) [N, N, N m]; default is its own saturated output.
+    /// Non-finite components are taken as 0.
+    pub fn set_applied(&mut self, tau: Vec3) {
+        self.tau_applied = tau.map(|x| if x.is_finite() { x } else { 0.0 });
+    }
+
+    /// Observer velocity estimate nu_hat [m/s, m/s, rad/s] (body frame).
+    pub fn nu_hat(&self) -> Vec3 {
+        self.state.nu_hat
+    }
+
+    /// Observer pose estimate eta_hat [m, m, rad] (heading continuous).
+    pub fn eta_hat(&self) -> Vec3 {
+        self.state.eta_hat
+    }
+
+    /// Network estimate of the lumped force at the last step, W_hat^T h [N, N, N m].
+    pub fn f_hat(&self) -> Vec3 {
+        self.state.w.tr_mul(&self.h_prev)
+    }
+
+    /// Offset mu [m, m, rad].
+    pub fn mu(&self) -> Vec3 {
+        self.mu
+    }
+
+    /// This boat's row of the graph.
+    pub fn links(&self) -> &BoatLinks {
+        &self.links
+    }
+
+    /// Parameters.
+    pub fn params(&self) -> &ControllerParams {
+        &self.params
+    }
+
+    /// Time integrated since construction (s).
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+
+    /// The force the controller assumes applied over the next interval.
+    pub fn applied(&self) -> Vec3 {
+        self.tau_applied
+    }
+
+    /// Differentiator output nu_r (SOLTD, Eq. 48, or the NADSC filter) [m/s, m/s, rad/s].
+    pub fn nu_r(&self) -> Vec3 {
+        self.state.nu_r
+    }
+
+    /// Differentiator derivative estimate nu_rd (SOLTD; 0 under NADSC).
+    pub fn nu_rd(&self) -> Vec3 {
+        self.state.nu_rd
+    }
+
+    /// ADS state beta (Eq. 44) [m/s, m/s, rad/s]; 0 under NADSC.
+    pub fn beta(&self) -> Vec3 {
+        self.state.beta
+    }
+}
+
+/// The barrier term of Eq. 47, `z3_l = z1_l / (k_b_l^2 - z1_l^2)`, for `|z1_l| < k_b_l`
+/// (the caller checks the set: outside it the sign flips and the law pushes the wrong way).
+#[inline]
+pub fn barrier_z3(z1: &Vec3, k_b: &Vec3) -> Vec3 {
+    Vec3::from_fn(|l, _| z1[l] / (k_b[l] * k_b[l] - z1[l] * z1[l]))
+}
+
+#[inline]
+fn finite(v: &Vec3) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn mbar() -> Mat3 {
+        Mat3::new(25.8, 0.0, 0.0, 0.0, 33.8, 1.0948, 0.0, 1.0948, 2.76)
+    }
+
+    fn leader_only() -> BoatLinks {
+        BoatLinks {
+            leader_weight: 1.0,
+            neighbours: vec![],
+        }
+    }
+
+    #[test]
+    fn barrier_term_hand_values() {
+        let kb = Vec3::new(0.6, 0.6, 0.2);
+        let z3 = barrier_z3(&Vec3::new(0.3, -0.3, 0.1), &kb);
+        // 0.3 / (0.36 - 0.09) = 10/9; 0.1 / (0.04 - 0.01) = 10/3.
+        assert!((z3.x - 10.0 / 9.0).abs() < 1e-12);
+        assert!((z3.y + 10.0 / 9.0).abs() < 1e-12);
+        assert!((z3.z - 10.0 / 3.0).abs() < 1e-12);
+        assert_eq!(barrier_z3(&Vec3::zeros(), &kb), Vec3::zeros());
+    }
+
+    /// A boat on its slot with the leader moving at a constant velocity: alpha is constant
+    /// (R^T eta_d_dot) and the SOLTD must follow it as a critically damped second-order system,
+    /// nu_r = alpha (1 - (1 + r t) e^(-r t)), nu_rd = alpha r^2 t e^(-r t).
+    fn soltd_step(internal_step_s: f64, steps: usize) -> Vec<(f64, Vec3, Vec3)> {
+        let mut p = ControllerParams::paper(mbar());
+        p.internal_step_s = internal_step_s;
+        let mu = Vec3::new(1.2, 0.0, 0.0);
+        let reference = Reference {
+            eta_d: Vec3::zeros(),
+            eta_d_dot: Vec3::new(0.1, 0.0, 0.0),
+            eta_d_ddot: Vec3::zeros(),
+        };
+        let eta = mu; // on the slot: z1 = 0
+        let mut c = Controller::new(p, leader_only(), mu, eta).unwrap();
+        let out = c.step(&eta, &[], &reference, 0.0).unwrap();
+        assert_eq!(out.alpha, Vec3::new(0.1, 0.0, 0.0));
+        let mut trace = vec![];
+        for k in 1..=steps {
+            c.step(&eta, &[], &reference, internal_step_s).unwrap();
+            trace.push((k as f64 * internal_step_s, c.nu_r(), c.nu_rd()));
+        }
+        trace
+    }
+
+    #[test]
+    fn soltd_step_response_is_critically_damped() {
+        let r = 1000.0;
+        for (t, nu_r, nu_rd) in soltd_step(1e-4, 100) {
+            let want = 0.1 * (1.0 - (1.0 + r * t) * (-r * t).exp());
+            let want_d = 0.1 * r * r * t * (-r * t).exp();
+            // RK4 at r h = 0.1: global error of order (r h)^4 = 1e-4 of alpha.
+            assert!(
+                (nu_r.x - want).abs() < 1e-4 * 0.1,
+                "t = {t}: {} vs {want}",
+                nu_r.x
+            );
+            assert!((nu_rd.x - want_d).abs() < 1e-4 * 0.1 * r, "t = {t}");
+            assert_eq!(nu_r.y, 0.0);
+        }
+        // At the default 1 ms step (r h = 1) RK4 keeps the shape within 3 % of the step (the
+        // largest deviation, 2.7 %, is at the first step) and never overshoots.
+        let coarse = soltd_step(1e-3, 20);
+        for &(t, nu_r, _) in &coarse {
+            let want = 0.1 * (1.0 - (1.0 + r * t) * (-r * t).exp());
+            assert!(
+                (nu_r.x - want).abs() < 0.03 * 0.1,
+                "t = {t}: {} vs {want}",
+                nu_r.x
+            );
+            assert!(nu_r.x <= 0.1 + 1e-12);
+        }
+        // Half the way up at about t = 1.68 / r, 99.5 % after 8 / r.
+        assert!((coarse[7].1.x - 0.1).abs() < 0.1 * 0.005);
+    }
+
+    #[test]
+    fn non_finite_inputs_are_refused_and_change_nothing() {
+        let p = ControllerParams::paper(mbar());
+        let mu = Vec3::zeros();
+        let mut c = Controller::new(p, leader_only(), mu, Vec3::new(0.1, 0.0, 0.0)).unwrap();
+        let r = Reference::default();
+        let before = (c.nu_hat(), c.eta_hat(), c.time_s());
+        let nan = Vec3::new(f64::NAN, 0.0, 0.0);
+        assert_eq!(
+            c.step(&nan, &[], &r, 0.001),
+            Err(ControlError::NonFinite { what: "eta_meas" })
+        );
+        let bad_ref = Reference {
+            eta_d_dot: Vec3::new(0.0, f64::INFINITY, 0.0),
+            ..r
+        };
+        assert_eq!(
+            c.step(&Vec3::zeros(), &[], &bad_ref, 0.001),
+            Err(ControlError::NonFinite { what: "reference" })
+        );
+        assert_eq!(
+            c.step(&Vec3::zeros(), &[], &r, f64::NAN),
+            Err(ControlError::NonFinite { what: "dt_s" })
+        );
+        assert!(matches!(
+            c.step(&Vec3::zeros(), &[], &r, -1.0),
+            Err(ControlError::BadParams { key: "dt_s", .. })
+        ));
+        assert!(matches!(
+            c.step(&Vec3::zeros(), &[Neighbour::default()], &r, 0.001),
+            Err(ControlError::BadParams {
+                key: "neighbours",
+                ..
+            })
+        ));
+        assert_eq!(before, (c.nu_hat(), c.eta_hat(), c.time_s()));
+    }
+
+    #[test]
+    fn barrier_broken_names_the_axis_and_never_divides() {
+        let p = ControllerParams::paper(mbar());
+        let mut c = Controller::new(p, leader_only(), Vec3::zeros(), Vec3::zeros()).unwrap();
+        let r = Reference::default();
+        // heading error exactly k_b3 = 0.2 rad: the denominator would be zero.
+        let err = c
+            .step(&Vec3::new(0.0, 0.0, 0.2), &[], &r, 0.001)
+            .unwrap_err();
+        assert_eq!(
+            err,
+            ControlError::BarrierBroken {
+                axis: 2,
+                z1: 0.2,
+                k_b: 0.2
+            }
+        );
+        assert_eq!(
+            err.to_string(),
+            "barrier broken on axis 2: |z1| = 0.2 >= k_b = 0.2"
+        );
+        assert_eq!(c.applied(), Vec3::zeros());
+        let err = c
+            .step(&Vec3::new(0.0, -0.7, 0.0), &[], &r, 0.001)
+            .unwrap_err();
+        assert!(matches!(err, ControlError::BarrierBroken { axis: 1, .. }));
+        // Back inside: the law works again and the output is finite.
+        let out = c.step(&Vec3::new(0.05, 0.0, 0.0), &[], &r, 0.001).unwrap();
+        assert!(out.tau.iter().all(|x| x.is_finite()));
+        assert!((out.blf_ratio - 0.05 / 0.6).abs() < 1e-12);
+    }
+
+    #[test]
+    fn heading_error_wraps_across_pi() {
+        // Reference heading pi, boat at -pi + 0.05 (the same direction 0.05 rad further).
+        let p = ControllerParams::paper(mbar());
+        let mut c =
+            Controller::new(p, leader_only(), Vec3::zeros(), Vec3::new(0.0, 0.0, -PI_M)).unwrap();
+        let r = Reference {
+            eta_d: Vec3::new(0.0, 0.0, std::f64::consts::PI),
+            ..Default::default()
+        };
+        let out = c.step(&Vec3::new(0.0, 0.0, -PI_M), &[], &r, 0.0).unwrap();
+        assert!((out.z1.z - 0.05).abs() < 1e-12, "{}", out.z1.z);
+        // The observer's heading stays continuous and its innovation wraps: no 2 pi kick.
+        for _ in 0..100 {
+            // The boat is held still (no force applied), as the measurement says.
+            c.set_applied(Vec3::zeros());
+            let out = c.step(&Vec3::new(0.0, 0.0, -PI_M), &[], &r, 0.001).unwrap();
+            assert!(out.nu_hat.z.abs() < 1e-6, "{}", out.nu_hat.z);
+        }
+    }
+    const PI_M: f64 = std::f64::consts::PI - 0.05;
+
+    #[test]
+    fn sub_steps_match_fine_steps() {
+        // One 20 ms step equals twenty 1 ms steps with the same held inputs.
+        let p = ControllerParams::paper(mbar());
+        let mu = Vec3::new(1.0, 0.0, 0.0);
+        let eta0 = Vec3::new(1.1, 0.1, 0.05);
+        let r = Reference {
+            eta_d_dot: Vec3::new(0.1, 0.0, 0.0),
+            ..Default::default()
+        };
+        let mut a = Controller::new(p, leader_only(), mu, eta0).unwrap();
+        let mut b = a.clone();
+        a.step(&eta0, &[], &r, 0.0).unwrap();
+        b.step(&eta0, &[], &r, 0.0).unwrap();
+        a.set_applied(Vec3::new(0.5, -0.2, 0.1));
+        b.set_applied(Vec3::new(0.5, -0.2, 0.1));
+        let oa = a.step(&eta0, &[], &r, 0.02).unwrap();
+        let mut ob = None;
+        for _ in 0..20 {
+            b.set_applied(Vec3::new(0.5, -0.2, 0.1));
+            ob = Some(b.step(&eta0, &[], &r, 0.001).unwrap());
+        }
+        let ob = ob.unwrap();
+        assert!(
+            (oa.nu_hat - ob.nu_hat).norm() < 1e-9,
+            "{} {}",
+            oa.nu_hat,
+            ob.nu_hat
+        );
+        assert!((a.nu_r() - b.nu_r()).norm() < 1e-9);
+        assert!((a.time_s() - 0.02).abs() < 1e-15);
+    }
+
+    /// At a telemetry period the sampled inputs are interpolated between calls and alpha is
+    /// recomputed every internal step, so a boat whose pose ramps, sampled every 20 ms, drives
+    /// the SOLTD, the ADS and the observer exactly as when stepped every 1 ms (a held pose
+    /// would step alpha at each call: nu_rd would spike within the period and be about 0 at
+    /// its end).
+    #[test]
+    fn sampled_ramp_matches_fine_steps() {
+        let p = ControllerParams::paper(mbar());
+        let r = Reference {
+            eta_d_dot: Vec3::new(0.1, 0.0, 0.0),
+            ..Default::default()
+        };
+        // From a 0.1 m, 0.05 rad error, the boat drifts: z1 ramps on every axis.
+        let pose = |t: f64| Vec3::new(0.1 + 0.02 * t, -0.05 + 0.01 * t, 0.05 - 0.03 * t);
+        let mut coarse = Controller::new(p, leader_only(), Vec3::zeros(), pose(0.0)).unwrap();
+        let mut fine = coarse.clone();
+        coarse.step(&pose(0.0), &[], &r, 0.0).unwrap();
+        fine.step(&pose(0.0), &[], &r, 0.0).unwrap();
+        let tau = Vec3::new(0.5, -0.2, 0.1);
+        for k in 1..=50 {
+            coarse.set_applied(tau);
+            let oc = coarse.step(&pose(k as f64 * 0.02), &[], &r, 0.02).unwrap();
+            let mut of = None;
+            for m in 1..=20 {
+                fine.set_applied(tau);
+                let t = (k - 1) as f64 * 0.02 + m as f64 * 0.001;
+                of = Some(fine.step(&pose(t), &[], &r, 0.001).unwrap());
+            }
+            let of = of.unwrap();
+            let close = |a: Vec3, b: Vec3, what: &str| {
+                assert!(
+                    (a - b).norm() <= 1e-9 * (1.0 + b.norm()),
+                    "k = {k}: {what} {a} vs {b}"
+                );
+            };
+            close(coarse.nu_rd(), fine.nu_rd(), "nu_rd");
+            close(coarse.nu_r(), fine.nu_r(), "nu_r");
+            close(coarse.beta(), fine.beta(), "beta");
+            close(oc.nu_hat, of.nu_hat, "nu_hat");
+            close(oc.tau_cmd, of.tau_cmd, "tau_c");
+        }
+        // The ramp's rate reaches the SOLTD's derivative (not 0, as with a held pose).
+        assert!(coarse.nu_rd().norm() > 0.05, "{}", coarse.nu_rd());
+    }
+
+    proptest! {
+        #[test]
+        fn saturation_never_exceeds_its_limit(
+            t in proptest::array::uniform3(-1e300f64..1e300),
+            m in proptest::array::uniform3(1e-6f64..1e6),
+        ) {
+            let (tau, max) = (Vec3::from(t), Vec3::from(m));
+            let s = saturate(&tau, &max);
+            for l in 0..3 {
+                prop_assert!(s[l].abs() <= max[l]);
+                if tau[l].abs() <= max[l] { prop_assert_eq!(s[l], tau[l]); }
+            }
+        }
+
+        #[test]
+        fn output_is_finite_for_any_finite_input_inside_the_barrier_set(
+            frac in proptest::array::uniform3(-0.999f64..0.999),
+            frac_n in proptest::array::uniform3(-0.45f64..0.45),
+            eta_d in proptest::array::uniform3(-1e3f64..1e3),
+            eta_d_dot in proptest::array::uniform3(-10f64..10.0),
+            nu_n in proptest::array::uniform3(-100f64..100.0),
+            dts in proptest::collection::vec(1e-5f64..0.5, 1..8),
+            law_nadsc in any::<bool>(),
+            saturated in any::<bool>(),
+        ) {
+            // Boat 0 hears the leader and one neighbour; the neighbour's pose is placed so
+            // that z1 = frac * k_b.
+            let mut p = ControllerParams::paper(mbar());
+            p.law = if law_nadsc { Law::Nadsc } else { Law::Proposed };
+            p.saturated = saturated;
+            let kb = p.gains.k_b;
+            let links = BoatLinks { leader_weight: 1.0, neighbours: vec![(1, 1.0)] };
+            let mu = Vec3::new(1.2, 0.0, 0.0);
+            let mu_j = Vec3::new(-1.2, 0.0, 0.0);
+            let eta_d = Vec3::from(eta_d);
+            let e_leader = Vec3::from(frac_n).component_mul(&kb);
+            let eta = eta_d + mu + e_leader;
+            let z1 = Vec3::from(frac).component_mul(&kb);
+            // z1 = e_leader + (eta - eta_j - (mu - mu_j)) => eta_j = eta - (mu - mu_j) - (z1 - e_leader)
+            let eta_j = eta - (mu - mu_j) - (z1 - e_leader);
+            let reference = Reference { eta_d, eta_d_dot: Vec3::from(eta_d_dot), eta_d_ddot: Vec3::zeros() };
+            let nb = [Neighbour { eta: eta_j, nu_hat: Vec3::from(nu_n), mu: mu_j, weight: 1.0 }];
+            let mut c = Controller::new(p, links, mu, eta).unwrap();
+            for dt in dts {
+                match c.step(&eta, &nb, &reference, dt) {
+                    Ok(out) => {
+                        for v in [out.tau_cmd, out.tau, out.z1, out.alpha, out.nu_hat, out.eta_hat, out.f_hat] {
+                            prop_assert!(v.iter().all(|x| x.is_finite()), "{:?}", out);
+                        }
+                        prop_assert!(out.blf_ratio < 1.0);
+                        if saturated {
+                            prop_assert!(saturate(&out.tau, &p.tau_max) == out.tau);
+                        }
+                    }
+                    Err(e) => prop_assert!(false, "{e}"),
+                }
+            }
+        }
+
+        #[test]
+        fn arbitrary_inputs_never_panic_or_return_nan(
+            eta in proptest::array::uniform3(proptest::num::f64::ANY),
+            eta_d in proptest::array::uniform3(proptest::num::f64::ANY),
+            dt in proptest::num::f64::ANY,
+        ) {
+            let p = ControllerParams::paper(mbar());
+            let mut c = Controller::new(p, leader_only(), Vec3::zeros(), Vec3::zeros()).unwrap();
+            let r = Reference { eta_d: Vec3::from(eta_d), ..Default::default() };
+            if let Ok(out) = c.step(&Vec3::from(eta), &[], &r, dt) {
+                prop_assert!(out.tau.iter().chain(out.tau_cmd.iter()).all(|x| x.is_finite()));
+            }
+        }
+    }
+}

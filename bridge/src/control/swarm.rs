@@ -1,0 +1,321 @@
+//! Several boats' controllers stepped together in process (simulation, scenario runs).
+//!
+//! Jacobi: every boat sees its neighbours' `nu_hat` from the previous step and their poses of
+//! this step, as it would over a network. [`Swarm::new`] checks a fixed setup;
+//! [`Swarm::start`] makes a [`RunningSwarm`] from the initial poses. Stepping allocates nothing.
+
+use super::controller::{ControlError, ControlOutput, Controller, Neighbour};
+use super::graph::Graph;
+use super::params::ControllerParams;
+use super::reference::Reference;
+use super::Vec3;
+
+/// One boat of the swarm: its controller parameters and offset mu [m, m, rad].
+#[derive(Debug, Clone, PartialEq)]
+pub struct BoatSpec {
+    /// Controller parameters.
+    pub params: ControllerParams,
+    /// Offset from the leader's reference point [m, m, rad].
+    pub mu: Vec3,
+}
+
+/// The swarm's setup: the graph and one [`BoatSpec`] per graph node.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SwarmParams {
+    /// Communication graph.
+    pub graph: Graph,
+    /// Boats, in graph order.
+    pub boats: Vec<BoatSpec>,
+}
+
+/// A boat's error, naming the boat 1-based.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("boat {}: {source}", boat + 1)]
+pub struct SwarmError {
+    /// 0-based boat.
+    pub boat: usize,
+    /// What went wrong.
+    pub source: ControlError,
+}
+
+/// A checked swarm setup.
+#[derive(Debug, Clone)]
+pub struct Swarm {
+    params: SwarmParams,
+}
+
+impl Swarm {
+    /// Check the setup.
+    ///
+    /// # Errors
+    /// [`SwarmError`] if the number of boats differs from the graph's, or a boat's parameters
+    /// or offset are invalid.
+    pub fn new(p: SwarmParams) -> Result<Swarm, SwarmError> {
+        if p.boats.len() != p.graph.len() {
+            return Err(SwarmError {
+                boat: p.boats.len().min(p.graph.len()),
+                source: ControlError::BadParams {
+                    key: "boats",
+                    rule: "one per graph node",
+                },
+            });
+        }
+        for (boat, b) in p.boats.iter().enumerate() {
+            b.params
+                .validate()
+                .map_err(|source| SwarmError { boat, source })?;
+            if !b.mu.iter().all(|x| x.is_finite()) {
+                return Err(SwarmError {
+                    boat,
+                    source: ControlError::NonFinite { what: "mu" },
+                });
+            }
+        }
+        Ok(Swarm { params: p })
+    }
+
+    /// Number of boats.
+    pub fn len(&self) -> usize {
+        self.params.boats.len()
+    }
+
+    /// Always false (a graph has at least one boat).
+    pub fn is_empty(&self) -> bool {
+        self.params.boats.is_empty()
+    }
+
+    /// The setup.
+    pub fn params(&self) -> &SwarmParams {
+        &self.params
+    }
+
+    /// Start from the boats' first measured poses.
+    ///
+    /// # Errors
+    /// [`SwarmError`] if `eta0` does not hold one pose per boat or a pose is not finite.
+    pub fn start(&self, eta0: &[Vec3]) -> Result<RunningSwarm, SwarmError> {
+        let n = self.len();
+        if eta0.len() != n {
+            return Err(SwarmError {
+                boat: eta0.len().min(n),
+                source: ControlError::BadParams {
+                    key: "eta0",
+                    rule: "one pose per boat",
+                },
+            });
+        }
+        let mut controllers = Vec::with_capacity(n);
+        let mut scratch = Vec::with_capacity(n);
+        for (i, b) in self.params.boats.iter().enumerate() {
+            let links = self.params.graph.links(i).clone();
+            scratch.push(
+                links
+                    .neighbours
+                    .iter()
+                    .map(|&(j, w)| Neighbour {
+                        eta: eta0[j],
+                        nu_hat: Vec3::zeros(),
+                        mu: self.params.boats[j].mu,
+                        weight: w,
+                    })
+                    .collect::<Vec<_>>(),
+            );
+            let c = Controller::new(b.params, links, b.mu, eta0[i])
+                .map_err(|source| SwarmError { boat: i, source })?;
+            controllers.push(c);
+        }
+        Ok(RunningSwarm {
+            controllers,
+            scratch,
+            nu_hat_prev: vec![Vec3::zeros(); n],
+            outputs: vec![ControlOutput::default(); n],
+        })
+    }
+}
+
+/// A running swarm: one [`Controller`] per boat.
+#[derive(Debug, Clone)]
+pub struct RunningSwarm {
+    controllers: Vec<Controller>,
+    /// Per boat, its neighbours' messages (filled each step, never reallocated).
+    scratch: Vec<Vec<Neighbour>>,
+    nu_hat_prev: Vec<Vec3>,
+    outputs: Vec<ControlOutput>,
+}
+
+impl RunningSwarm {
+    /// Step every boat with the measured poses `etas` (one per boat), the leader's reference
+    /// and the time since the previous step. Neighbours' `nu_hat` are those of the previous
+    /// step (Jacobi).
+    ///
+    /// # Errors
+    /// The first boat whose controller fails; boats before it have stepped, the others not.
+    pub fn step(
+        &mut self,
+        etas: &[Vec3],
+        reference: &Reference,
+        dt_s: f64,
+    ) -> Result<&[ControlOutput], SwarmError> {
+        let n = self.controllers.len();
+        if etas.len() != n {
+            return Err(SwarmError {
+                boat: etas.len().min(n),
+                source: ControlError::BadParams {
+                    key: "etas",
+                    rule: "one pose per boat",
+                },
+            });
+        }
+        for (prev, c) in self.nu_hat_prev.iter_mut().zip(&self.controllers) {
+            *prev = c.nu_hat();
+        }
+        for i in 0..n {
+            let msgs = &mut self.scratch[i];
+            for (m, &(j, _)) in msgs.iter_mut().zip(&self.controllers[i].links().neighbours) {
+                m.eta = etas[j];
+                m.nu_hat = self.nu_hat_prev[j];
+            }
+            let out = self.controllers[i]
+                .step(&etas[i], msgs, reference, dt_s)
+                .map_err(|source| SwarmError { boat: i, source })?;
+            self.outputs[i] = out;
+        }
+        Ok(&self.outputs)
+    }
+
+    /// Boat i's controller.
+    ///
+    /// # Panics
+    /// If `i >= self.len()`.
+    pub fn controller(&self, i: usize) -> &Controller {
+        &self.controllers[i]
+    }
+
+    /// Tell boat i's controller what force was really applied.
+    ///
+    /// # Panics
+    /// If `i >= self.len()`.
+    pub fn set_applied(&mut self, i: usize, tau: Vec3) {
+        self.controllers[i].set_applied(tau);
+    }
+
+    /// Number of boats.
+    pub fn len(&self) -> usize {
+        self.controllers.len()
+    }
+
+    /// Always false.
+    pub fn is_empty(&self) -> bool {
+        self.controllers.is_empty()
+    }
+
+    /// The last step's outputs.
+    pub fn outputs(&self) -> &[ControlOutput] {
+        &self.outputs
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::{Mat3, ReferencePath};
+
+    fn params() -> ControllerParams {
+        ControllerParams::paper(Mat3::new(
+            25.8, 0.0, 0.0, 0.0, 33.8, 1.0948, 0.0, 1.0948, 2.76,
+        ))
+    }
+
+    fn spec(mu: Vec3) -> BoatSpec {
+        BoatSpec {
+            params: params(),
+            mu,
+        }
+    }
+
+    #[test]
+    fn swarm_steps_like_hand_wired_controllers_with_previous_step_estimates() {
+        // Leader -> boat 1 -> boat 2.
+        let graph = Graph::new(&[vec![], vec![0]], &[true, false]).unwrap();
+        let mu = [Vec3::new(0.5, 0.0, 0.0), Vec3::new(-0.5, 0.0, 0.0)];
+        let boats = mu.iter().map(|m| spec(*m)).collect();
+        let swarm = Swarm::new(SwarmParams {
+            graph: graph.clone(),
+            boats,
+        })
+        .unwrap();
+        let eta0 = [Vec3::new(0.6, 0.1, 0.05), Vec3::new(-0.4, -0.1, 0.0)];
+        let mut running = swarm.start(&eta0).unwrap();
+        let mut c0 = Controller::new(params(), graph.links(0).clone(), mu[0], eta0[0]).unwrap();
+        let mut c1 = Controller::new(params(), graph.links(1).clone(), mu[1], eta0[1]).unwrap();
+        let path = ReferencePath::Paper;
+        for k in 0..200 {
+            let dt = if k == 0 { 0.0 } else { 0.001 };
+            let t = f64::from(k) * 0.001;
+            // Poses move a little so that the estimates are not all zero.
+            let etas = [
+                eta0[0] + Vec3::new(0.1 * t, 0.0, 0.0),
+                eta0[1] + Vec3::new(0.05 * t, 0.0, 0.0),
+            ];
+            let r = path.sample(t);
+            let nu0_prev = c0.nu_hat();
+            let o0 = c0.step(&etas[0], &[], &r, dt).unwrap();
+            let nb = [Neighbour {
+                eta: etas[0],
+                nu_hat: nu0_prev,
+                mu: mu[0],
+                weight: 1.0,
+            }];
+            let o1 = c1.step(&etas[1], &nb, &r, dt).unwrap();
+            let outs = running.step(&etas, &r, dt).unwrap();
+            assert_eq!(outs[0], o0);
+            assert_eq!(outs[1], o1, "step {k}");
+        }
+        assert!(c0.nu_hat().norm() > 0.0);
+        assert_eq!(running.len(), 2);
+        assert_eq!(running.controller(1).nu_hat(), c1.nu_hat());
+    }
+
+    #[test]
+    fn setup_errors_name_the_boat() {
+        let graph = Graph::new(&[vec![], vec![0]], &[true, false]).unwrap();
+        let mut bad = params();
+        bad.gains.k2 = Vec3::new(1.0, -1.0, 1.0);
+        let boats = vec![
+            spec(Vec3::zeros()),
+            BoatSpec {
+                params: bad,
+                mu: Vec3::zeros(),
+            },
+        ];
+        let err = Swarm::new(SwarmParams {
+            graph: graph.clone(),
+            boats,
+        })
+        .unwrap_err();
+        assert_eq!(err.boat, 1);
+        assert_eq!(
+            err.to_string(),
+            "boat 2: bad parameter k2: must be finite and > 0 on every axis"
+        );
+        let boats = vec![spec(Vec3::zeros())];
+        assert!(Swarm::new(SwarmParams {
+            graph: graph.clone(),
+            boats
+        })
+        .is_err());
+        let boats = (0..2).map(|_| spec(Vec3::zeros())).collect();
+        let swarm = Swarm::new(SwarmParams { graph, boats }).unwrap();
+        assert!(swarm.start(&[Vec3::zeros()]).is_err());
+        let err = swarm
+            .start(&[Vec3::zeros(), Vec3::new(f64::NAN, 0.0, 0.0)])
+            .unwrap_err();
+        assert_eq!(
+            err,
+            SwarmError {
+                boat: 1,
+                source: ControlError::NonFinite { what: "eta0" }
+            }
+        );
+    }
+}
