@@ -1,0 +1,547 @@
+//! The figures `metrics.json` reports, computed sample by sample so that the in-process runner
+//! (every step) and a recorded [`Trajectory`] (every logged row) share one definition.
+//!
+//! Definitions (SI units):
+//! - `blf_ratio_max`: max over time, boats and axes of `|z1_l| / k_b_l` (Eq. 45; < 1 inside the
+//!   barrier set).
+//! - position error: `||(eta - eta_d - mu)_{x,y}||`, the horizontal part only (metres); heading
+//!   is judged by the barrier ratio. `pos_err_after_50s_*` take every boat and sample with
+//!   `t >= 50 s` (after the leader's first straight leg).
+//! - `settle_time_5cm_s`: the first sample time after which every boat's position error stays
+//!   below 0.05 m to the end of the run; `null` if it is above at the end.
+//! - `vel_est_rms_after_20s`: per axis, the RMS over boats and samples with `t >= 20 s` of
+//!   `nu_hat - nu` (m/s, m/s, rad/s); `null` without the true velocity.
+//! - `min_separation_m`: the smallest distance between two boats at any sample.
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use super::trajectory::{BoatSample, Trajectory};
+
+type Vec3 = Vector3<f64>;
+
+/// Position error below which a boat counts as settled (m).
+pub const SETTLE_BAND_M: f64 = 0.05;
+/// Start of the window of the position-error figures (s).
+pub const POS_ERR_FROM_S: f64 = 50.0;
+/// Start of the window of the estimate RMS figures (s).
+pub const EST_RMS_FROM_S: f64 = 20.0;
+
+/// Per-boat figures.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BoatMetrics {
+    /// Boat name.
+    pub name: String,
+    /// Max of `|z1_l| / k_b_l` over time and axes.
+    pub blf_ratio_max: f64,
+    /// Max horizontal position error for t >= 50 s (m).
+    pub pos_err_after_50s_max_m: Option<f64>,
+    /// This boat's own settling time to 5 cm (s).
+    pub settle_time_5cm_s: Option<f64>,
+    /// Max applied |tau| per axis (N, N, N m).
+    pub tau_abs_max: [f64; 3],
+}
+
+/// Everything in `metrics.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    /// "proposed" or "nadsc".
+    pub law: String,
+    /// Actuator limits on.
+    pub saturated: bool,
+    /// RBF network on.
+    pub network: bool,
+    /// Number of boats.
+    pub boats: usize,
+    /// Controller call period (s).
+    pub step_s: f64,
+    /// Number of instants the figures are computed over.
+    pub samples: usize,
+    /// Simulated time reached (s).
+    pub sim_time_s: f64,
+    /// Wall-clock time spent stepping the simulation (s), file output excluded; 0 when
+    /// computed from a recording.
+    pub wall_time_s: f64,
+    /// Whether the run reached its planned duration.
+    pub completed: bool,
+    /// Why it stopped early (a controller error), if it did.
+    pub stop_reason: Option<String>,
+    /// Max over time, boats and axes of `|z1_l| / k_b_l`.
+    pub blf_ratio_max: f64,
+    /// The same at the first sample.
+    pub blf_ratio_at_start: f64,
+    /// Whether every `|z1_l|` stayed below `k_b_l`.
+    pub barrier_kept: bool,
+    /// Max applied |tau| per axis over time and boats (N, N, N m).
+    pub tau_abs_max: [f64; 3],
+    /// The actuator limits (N, N, N m).
+    pub tau_limit: [f64; 3],
+    /// Max commanded |tau_c| before saturation, when known.
+    pub tau_cmd_abs_max: Option<[f64; 3]>,
+    /// Max horizontal position error for t >= 50 s over boats (m).
+    pub pos_err_after_50s_max_m: Option<f64>,
+    /// Mean horizontal position error for t >= 50 s over boats and samples (m).
+    pub pos_err_after_50s_mean_m: Option<f64>,
+    /// Time after which every boat's horizontal position error stays below 5 cm (s).
+    pub settle_time_5cm_s: Option<f64>,
+    /// What the position error is: always "x,y (horizontal norm of eta - eta_d - mu)".
+    pub pos_err_definition: String,
+    /// RMS of `nu_hat - nu` for t >= 20 s per axis (m/s, m/s, rad/s).
+    pub vel_est_rms_after_20s: Option<[f64; 3]>,
+    /// RMS of `f_hat - f` for t >= 20 s per axis (N, N, N m).
+    pub lumped_est_rms_after_20s: Option<[f64; 3]>,
+    /// Smallest distance between two boats (m).
+    pub min_separation_m: Option<f64>,
+    /// Per-boat figures.
+    pub per_boat: Vec<BoatMetrics>,
+}
+
+#[derive(Debug, Clone, Default)]
+struct Rms {
+    sum_sq: Vec3,
+    count: usize,
+    missing: bool,
+}
+
+impl Rms {
+    fn add(&mut self, est: &Vec3, truth: Option<&Vec3>) {
+        match truth {
+            Some(t) => {
+                self.sum_sq += (est - t).component_mul(&(est - t));
+                self.count += 1;
+            }
+            None => self.missing = true,
+        }
+    }
+
+    fn value(&self) -> Option<[f64; 3]> {
+        (self.count > 0 && !self.missing).then(|| {
+            let v = self.sum_sq / self.count as f64;
+            [v.x.sqrt(), v.y.sqrt(), v.z.sqrt()]
+        })
+    }
+}
+
+#[derive(Debug, Clone)]
+struct BoatAcc {
+    blf_max: f64,
+    err_max: Option<f64>,
+    settled_since: Option<f64>,
+    tau_abs_max: Vec3,
+}
+
+/// Feeds on samples, one instant at a time; never allocates after construction.
+#[derive(Debug, Clone)]
+pub struct MetricsAccumulator {
+    names: Vec<String>,
+    offsets: Vec<Vec3>,
+    k_b: Vec3,
+    tau_limit: Vec3,
+    samples: usize,
+    last_t: f64,
+    blf_max: f64,
+    blf_at_start: f64,
+    tau_abs_max: Vec3,
+    tau_cmd_abs_max: Option<Vec3>,
+    tau_cmd_missing: bool,
+    err_sum: f64,
+    err_count: usize,
+    err_max: Option<f64>,
+    settled_since: Option<f64>,
+    vel: Rms,
+    lumped: Rms,
+    min_sep: Option<f64>,
+    boats: Vec<BoatAcc>,
+}
+
+impl MetricsAccumulator {
+    /// For boats with these names and offsets, barrier widths and limits.
+    pub fn new(names: Vec<String>, offsets: Vec<Vec3>, k_b: Vec3, tau_limit: Vec3) -> Self {
+        let n = names.len();
+        Self {
+            names,
+            offsets,
+            k_b,
+            tau_limit,
+            samples: 0,
+            last_t: 0.0,
+            blf_max: 0.0,
+            blf_at_start: 0.0,
+            tau_abs_max: Vec3::zeros(),
+            tau_cmd_abs_max: None,
+            tau_cmd_missing: false,
+            err_sum: 0.0,
+            err_count: 0,
+            err_max: None,
+            settled_since: None,
+            vel: Rms::default(),
+            lumped: Rms::default(),
+            min_sep: None,
+            boats: vec![
+                BoatAcc {
+                    blf_max: 0.0,
+                    err_max: None,
+                    settled_since: None,
+                    tau_abs_max: Vec3::zeros()
+                };
+                n
+            ],
+        }
+    }
+
+    /// Add one instant: the leader's pose and one sample per boat.
+    pub fn push(&mut self, time_s: f64, eta_d: &Vec3, samples: &[BoatSample]) {
+        let first = self.samples == 0;
+        self.samples += 1;
+        self.last_t = time_s;
+        let mut all_settled = true;
+        let mut blf_now: f64 = 0.0;
+        for (i, s) in samples.iter().enumerate() {
+            let b = &mut self.boats[i];
+            let ratio = s.z1.abs().component_div(&self.k_b).max();
+            blf_now = blf_now.max(ratio);
+            b.blf_max = b.blf_max.max(ratio);
+            let tau = s.tau.abs();
+            b.tau_abs_max = b.tau_abs_max.sup(&tau);
+            self.tau_abs_max = self.tau_abs_max.sup(&tau);
+            match s.tau_cmd {
+                Some(c) => {
+                    let c = c.abs();
+                    self.tau_cmd_abs_max = Some(self.tau_cmd_abs_max.map_or(c, |m| m.sup(&c)));
+                }
+                None => self.tau_cmd_missing = true,
+            }
+            let e = s.eta - eta_d - self.offsets[i];
+            let err = e.x.hypot(e.y);
+            if err >= SETTLE_BAND_M || !err.is_finite() {
+                all_settled = false;
+                b.settled_since = None;
+            } else if b.settled_since.is_none() {
+                b.settled_since = Some(time_s);
+            }
+            if time_s >= POS_ERR_FROM_S {
+                self.err_sum += err;
+                self.err_count += 1;
+                self.err_max = Some(self.err_max.map_or(err, |m| m.max(err)));
+                b.err_max = Some(b.err_max.map_or(err, |m| m.max(err)));
+            }
+            if time_s >= EST_RMS_FROM_S {
+                self.vel.add(&s.nu_hat, s.nu.as_ref());
+                self.lumped.add(&s.f_hat, s.f.as_ref());
+            }
+            for t in &samples[i + 1..] {
+                let d = (s.eta.xy() - t.eta.xy()).norm();
+                self.min_sep = Some(self.min_sep.map_or(d, |m| m.min(d)));
+            }
+        }
+        self.blf_max = self.blf_max.max(blf_now);
+        if first {
+            self.blf_at_start = blf_now;
+        }
+        if !all_settled {
+            self.settled_since = None;
+        } else if self.settled_since.is_none() {
+            self.settled_since = Some(time_s);
+        }
+    }
+
+    /// The figures so far. `law`, switches, step and timings describe the run.
+    #[allow(clippy::too_many_arguments)]
+    pub fn finish(
+        &self,
+        law: &str,
+        saturated: bool,
+        network: bool,
+        step_s: f64,
+        wall_time_s: f64,
+        completed: bool,
+        stop_reason: Option<String>,
+    ) -> Metrics {
+        let arr = |v: Vec3| [v.x, v.y, v.z];
+        Metrics {
+            law: law.to_owned(),
+            saturated,
+            network,
+            boats: self.names.len(),
+            step_s,
+            samples: self.samples,
+            sim_time_s: self.last_t,
+            wall_time_s,
+            completed,
+            stop_reason,
+            blf_ratio_max: self.blf_max,
+            blf_ratio_at_start: self.blf_at_start,
+            barrier_kept: self.blf_max < 1.0,
+            tau_abs_max: arr(self.tau_abs_max),
+            tau_limit: arr(self.tau_limit),
+            tau_cmd_abs_max: if self.tau_cmd_missing {
+                None
+            } else {
+                self.tau_cmd_abs_max.map(arr)
+            },
+            pos_err_after_50s_max_m: self.err_max,
+            pos_err_after_50s_mean_m: (self.err_count > 0)
+                .then(|| self.err_sum / self.err_count as f64),
+            settle_time_5cm_s: self.settled_since,
+            pos_err_definition: "x,y: horizontal norm of eta - eta_d - mu".to_owned(),
+            vel_est_rms_after_20s: self.vel.value(),
+            lumped_est_rms_after_20s: self.lumped.value(),
+            min_separation_m: self.min_sep,
+            per_boat: self
+                .names
+                .iter()
+                .zip(&self.boats)
+                .map(|(name, b)| BoatMetrics {
+                    name: name.clone(),
+                    blf_ratio_max: b.blf_max,
+                    pos_err_after_50s_max_m: b.err_max,
+                    settle_time_5cm_s: b.settled_since,
+                    tau_abs_max: arr(b.tau_abs_max),
+                })
+                .collect(),
+        }
+    }
+}
+
+impl Trajectory {
+    /// The metrics of a recorded trajectory (every logged sample; wall time 0).
+    pub fn metrics(&self) -> Metrics {
+        let mut acc = MetricsAccumulator::new(
+            self.names.clone(),
+            self.offsets.clone(),
+            self.k_b,
+            self.tau_limit,
+        );
+        let mut row: Vec<BoatSample> = Vec::with_capacity(self.len());
+        for k in 0..self.samples() {
+            row.clear();
+            row.extend(self.boats.iter().map(|b| b[k]));
+            acc.push(self.time_s[k], &self.reference[k], &row);
+        }
+        acc.finish(
+            &self.law,
+            self.saturated,
+            self.network,
+            self.step_s,
+            0.0,
+            true,
+            None,
+        )
+    }
+}
+
+fn fmt_opt(v: Option<f64>, scale: f64, unit: &str, digits: usize) -> String {
+    match v {
+        Some(v) => format!("{:.*} {unit}", digits, v * scale),
+        None => "never".to_owned(),
+    }
+}
+
+impl Metrics {
+    /// A plain-text table for people; `spec` adds the spec's figures for the paper scenario.
+    pub fn summary_table(&self, spec: Option<&SpecFigures>) -> String {
+        let vel = |i: usize, scale: f64, unit: &str| {
+            fmt_opt(self.vel_est_rms_after_20s.map(|v| v[i]), scale, unit, 3)
+        };
+        let rows: Vec<(&str, String, Option<&str>)> = vec![
+            (
+                "law",
+                format!(
+                    "{} (saturated: {}, network: {})",
+                    self.law, self.saturated, self.network
+                ),
+                None,
+            ),
+            (
+                "simulated / wall time",
+                format!("{:.1} s / {:.2} s", self.sim_time_s, self.wall_time_s),
+                None,
+            ),
+            (
+                "max |z1|/k_b",
+                format!("{:.4}", self.blf_ratio_max),
+                spec.map(|s| s.blf),
+            ),
+            (
+                "max |tau| applied (limit)",
+                format!(
+                    "{:.3}, {:.3}, {:.3} ({}, {}, {})",
+                    self.tau_abs_max[0],
+                    self.tau_abs_max[1],
+                    self.tau_abs_max[2],
+                    self.tau_limit[0],
+                    self.tau_limit[1],
+                    self.tau_limit[2]
+                ),
+                None,
+            ),
+            (
+                "pos. error after 50 s mean / max",
+                format!(
+                    "{} / {}",
+                    fmt_opt(self.pos_err_after_50s_mean_m, 1e3, "mm", 2),
+                    fmt_opt(self.pos_err_after_50s_max_m, 1e3, "mm", 2)
+                ),
+                spec.map(|s| s.pos_err),
+            ),
+            (
+                "settle within 5 cm",
+                fmt_opt(self.settle_time_5cm_s, 1.0, "s", 2),
+                spec.map(|s| s.settle),
+            ),
+            (
+                "vel. estimate RMS after 20 s",
+                format!(
+                    "{}, {}, {}",
+                    vel(0, 1e3, "mm/s"),
+                    vel(1, 1e3, "mm/s"),
+                    vel(2, 1e3, "mrad/s")
+                ),
+                spec.map(|s| s.vel_rms),
+            ),
+            (
+                "min separation",
+                fmt_opt(self.min_separation_m, 1.0, "m", 3),
+                spec.map(|_| "1.06 m"),
+            ),
+        ];
+        let mut out = String::new();
+        let w = rows.iter().map(|r| r.0.len()).max().unwrap_or(0);
+        let wv = rows.iter().map(|r| r.1.len()).max().unwrap_or(0);
+        out.push_str(&format!(
+            "{:<w$}  {:<wv$}  {}\n",
+            "metric",
+            "this run",
+            if spec.is_some() { "spec" } else { "" }
+        ));
+        for (name, value, s) in rows {
+            out.push_str(&format!("{name:<w$}  {value:<wv$}  {}\n", s.unwrap_or("")));
+        }
+        if let Some(reason) = &self.stop_reason {
+            out.push_str(&format!("STOPPED EARLY: {reason}\n"));
+        }
+        out
+    }
+}
+
+/// The spec's figures for one variant of the paper scenario (control-law.md, last table).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SpecFigures {
+    /// max |z1|/k_b.
+    pub blf: &'static str,
+    /// Position error after 50 s, mean / max.
+    pub pos_err: &'static str,
+    /// Settling time within 5 cm.
+    pub settle: &'static str,
+    /// Velocity-estimate RMS after 20 s.
+    pub vel_rms: &'static str,
+}
+
+impl SpecFigures {
+    /// The spec's row for a law and its switches, if it has one.
+    pub fn for_run(law: &str, saturated: bool, network: bool) -> Option<Self> {
+        match (law, saturated, network) {
+            ("proposed", true, true) => Some(Self {
+                blf: "0.833",
+                pos_err: "0.9 / 2.0 mm",
+                settle: "6.0 s",
+                vel_rms: "2.1 mm/s, 0.36 mm/s, 1.3 mrad/s",
+            }),
+            ("nadsc", true, true) => Some(Self {
+                blf: "0.833",
+                pos_err: "7.3 / 130 mm",
+                settle: "84.9 s",
+                vel_rms: "similar",
+            }),
+            ("nadsc", false, true) => Some(Self {
+                blf: "0.833",
+                pos_err: "0.9 / 1.2 mm",
+                settle: "1.3 s",
+                vel_rms: "-",
+            }),
+            ("proposed", true, false) => Some(Self {
+                blf: "0.833",
+                pos_err: "39 / 50 mm",
+                settle: "never",
+                vel_rms: "89 mm/s, 3.6 mm/s, 34 mrad/s",
+            }),
+            _ => None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(eta: Vec3, nu_err: f64) -> BoatSample {
+        BoatSample {
+            eta,
+            nu: Some(Vec3::zeros()),
+            nu_hat: Vec3::repeat(nu_err),
+            tau: Vec3::new(1.0, -2.0, 0.5),
+            tau_cmd: Some(Vec3::new(10.0, 0.0, 0.0)),
+            z1: Vec3::new(0.3, 0.0, 0.1),
+            f: Some(Vec3::zeros()),
+            f_hat: Vec3::zeros(),
+        }
+    }
+
+    /// Two boats on a 1 s grid: boat 2 leaves the 5 cm band at t = 60 s and comes back.
+    fn trajectory() -> Trajectory {
+        let mut t = Trajectory::with_capacity(
+            vec!["a".into(), "b".into()],
+            vec![Vec3::new(1.0, 0.0, 0.0), Vec3::new(-1.0, 0.0, 0.0)],
+            Vec3::new(0.6, 0.6, 0.2),
+            Vec3::new(2.0, 2.0, 1.5),
+            "proposed",
+            true,
+            true,
+            0.001,
+            101,
+        );
+        for k in 0..=100 {
+            let time = f64::from(k);
+            let eta_d = Vec3::new(time * 0.1, 0.0, 0.0);
+            let off = if (58..=60).contains(&k) { 0.08 } else { 0.01 };
+            let a = sample(eta_d + Vec3::new(1.0, 0.03, 0.0), 0.002);
+            let b = sample(eta_d + Vec3::new(-1.0, off, 0.0), 0.002);
+            t.push(time, eta_d, &[a, b]);
+        }
+        t
+    }
+
+    #[test]
+    fn recorded_trajectory_gives_hand_computed_figures() {
+        let m = trajectory().metrics();
+        assert_eq!(m.samples, 101);
+        assert_eq!(m.sim_time_s, 100.0);
+        assert!((m.blf_ratio_max - 0.5).abs() < 1e-12);
+        assert_eq!(m.tau_abs_max, [1.0, 2.0, 0.5]);
+        // Boat 2 is out of the band at 58-60 s: settled from 61 s on; boat 1 from the start.
+        assert_eq!(m.settle_time_5cm_s, Some(61.0));
+        assert_eq!(m.per_boat[0].settle_time_5cm_s, Some(0.0));
+        assert!((m.pos_err_after_50s_max_m.unwrap() - 0.08).abs() < 1e-12);
+        let mean = m.pos_err_after_50s_mean_m.unwrap();
+        let expect = (51.0 * 0.03 + 48.0 * 0.01 + 3.0 * 0.08) / 102.0;
+        assert!((mean - expect).abs() < 1e-12, "{mean} vs {expect}");
+        let rms = m.vel_est_rms_after_20s.unwrap();
+        assert!(rms.iter().all(|r| (r - 0.002).abs() < 1e-12));
+        assert!((m.min_separation_m.unwrap() - (4.0 + 0.02f64.powi(2)).sqrt()).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_run_that_ends_outside_the_band_never_settles() {
+        let mut t = trajectory();
+        let k = t.samples() - 1;
+        t.boats[1][k].eta.y += 1.0;
+        assert_eq!(t.metrics().settle_time_5cm_s, None);
+    }
+
+    #[test]
+    fn without_true_velocity_the_rms_is_unknown() {
+        let mut t = trajectory();
+        t.boats[0][50].nu = None;
+        assert_eq!(t.metrics().vel_est_rms_after_20s, None);
+    }
+}
