@@ -14,11 +14,17 @@ struct Cli {
 enum Command {
     /// Run a scenario in process (no sockets): metrics.json, trajectory.csv and plots.
     Simulate(flotilla::scenario::cli::SimulateArgs),
+    /// Drive real (or simulated) autopilot boats in formation over MAVLink.
+    Run(flotilla::runtime::cli::RunArgs),
+    /// The paper's swarm on simulated boats over loopback UDP, with metrics and plots.
+    Demo(flotilla::runtime::cli::DemoArgs),
 }
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Simulate(args) => flotilla::scenario::cli::run(args),
+        Command::Run(args) => flotilla::runtime::cli::run(args),
+        Command::Demo(args) => flotilla::runtime::cli::demo(args),
     }
 }

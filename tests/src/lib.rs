@@ -1,2 +1,472 @@
-//! Helpers for the cross-process tests in `tests/tests/`: spawning the built binaries on
-//! free loopback ports and waiting on deadlines.
+//! Cross-process test helpers: find the built binaries, start `flotilla-sim` and `flotilla run`
+//! on free loopback ports, read the ports they print, talk MAVLink to them as a ground station,
+//! and wait on deadlines (never fixed sleeps). Every child is killed when its handle drops.
+//!
+//! Binaries are looked up next to the test executable (`target/<profile>/deps/..`), or via
+//! `FLOTILLA_BIN` / `FLOTILLA_SIM_BIN`. The lead's CI builds them first with
+//! `cargo build --workspace --bins`.
+
+use std::io::{BufRead, BufReader};
+use std::net::{SocketAddr, UdpSocket};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+pub use mavlink::dialects::ardupilotmega::MavMessage;
+use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader, MavlinkReader, Message};
+
+/// A built binary of this workspace: `env` overrides, else `target/<profile>/<name>`.
+///
+/// # Panics
+/// If the binary does not exist (build it with `cargo build --workspace --bins`).
+#[must_use]
+pub fn binary(name: &str, env: &str) -> PathBuf {
+    if let Some(p) = std::env::var_os(env) {
+        return PathBuf::from(p);
+    }
+    let exe = std::env::current_exe().expect("current exe");
+    // target/<profile>/deps/test-binary -> target/<profile>/<name>
+    let profile_dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("test binary lives in target/<profile>/deps");
+    let path = profile_dir.join(format!("{name}{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        path.exists(),
+        "{} not found: run `cargo build --workspace --bins` first or set {env}",
+        path.display()
+    );
+    path
+}
+
+/// `flotilla`.
+#[must_use]
+pub fn flotilla_bin() -> PathBuf {
+    binary("flotilla", "FLOTILLA_BIN")
+}
+
+/// `flotilla-sim`.
+#[must_use]
+pub fn sim_bin() -> PathBuf {
+    binary("flotilla-sim", "FLOTILLA_SIM_BIN")
+}
+
+/// The repository root.
+#[must_use]
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// A fresh scratch directory under the target dir's tmp.
+#[must_use]
+pub fn scratch_dir(name: &str) -> PathBuf {
+    let base =
+        std::env::var_os("CARGO_TARGET_TMPDIR").map_or_else(std::env::temp_dir, PathBuf::from);
+    let dir = base.join(format!("flotilla-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch dir");
+    dir
+}
+
+/// A child process killed (SIGKILL) when dropped, with its stdout lines on a channel.
+#[derive(Debug)]
+pub struct Proc {
+    /// The child.
+    pub child: Child,
+    lines: mpsc::Receiver<String>,
+}
+
+impl Proc {
+    /// Spawn `cmd` with stdout piped (stderr inherited so failures show in the test log).
+    ///
+    /// # Panics
+    /// If it cannot be started.
+    #[must_use]
+    pub fn spawn(mut cmd: Command) -> Self {
+        let mut child = cmd
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {cmd:?}: {e}"));
+        let out = child.stdout.take().expect("stdout");
+        let (tx, lines) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines() {
+                let Ok(line) = line else { break };
+                let _ = tx.send(line);
+            }
+        });
+        Self { child, lines }
+    }
+
+    /// The next stdout line matching `pred`, within `timeout`.
+    pub fn line_matching(&self, timeout: Duration, pred: impl Fn(&str) -> bool) -> Option<String> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.checked_duration_since(Instant::now())?;
+            match self.lines.recv_timeout(left) {
+                Ok(l) if pred(&l) => return Some(l),
+                Ok(_) => {}
+                Err(_) => return None,
+            }
+        }
+    }
+
+    /// Send SIGINT (as Ctrl-C does).
+    ///
+    /// # Panics
+    /// If `kill` cannot be run.
+    pub fn interrupt(&self) {
+        let ok = Command::new("kill")
+            .arg("-INT")
+            .arg(self.child.id().to_string())
+            .status()
+            .expect("kill")
+            .success();
+        assert!(ok, "kill -INT failed");
+    }
+
+    /// Wait for exit within `timeout`; `None` if it is still running.
+    pub fn wait_timeout(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                return Some(s);
+            }
+            if Instant::now() > deadline {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A running simulator and its boats' addresses.
+#[derive(Debug)]
+pub struct Sim {
+    /// The process.
+    pub proc: Proc,
+    /// Boat k's UDP address at index k - 1.
+    pub boats: Vec<SocketAddr>,
+}
+
+/// Start `flotilla-sim --boats n --listen 127.0.0.1:0 [extra...]` and read its boat lines.
+///
+/// # Panics
+/// If it does not print `n` boat lines within 20 s.
+#[must_use]
+pub fn start_sim(n: usize, extra: &[&str]) -> Sim {
+    let mut cmd = Command::new(sim_bin());
+    cmd.args(["--boats", &n.to_string(), "--listen", "127.0.0.1:0"])
+        .args(extra);
+    let proc = Proc::spawn(cmd);
+    let mut boats = vec![None; n];
+    for _ in 0..n {
+        let line = proc
+            .line_matching(Duration::from_secs(20), |l| l.starts_with("boat "))
+            .expect("flotilla-sim prints `boat K sysid S udp ADDR` for every boat within 20 s");
+        let w: Vec<&str> = line.split_whitespace().collect();
+        let k: usize = w[1].parse().expect("boat number");
+        let addr: SocketAddr = w[5].parse().expect("boat address");
+        boats[k - 1] = Some(addr);
+    }
+    Sim {
+        proc,
+        boats: boats
+            .into_iter()
+            .map(|b| b.expect("every boat printed"))
+            .collect(),
+    }
+}
+
+/// Replace or add `endpoint = "udpout:ADDR"` in each `[[boat]]` of a config text (boat k gets
+/// `boats[k-1]`), and set `[bridge] gcs` and `tlog`.
+#[must_use]
+pub fn config_for(text: &str, boats: &[SocketAddr], gcs: &[&str], tlog: Option<&Path>) -> String {
+    let mut out = String::new();
+    let mut k = 0;
+    for line in text.lines() {
+        let t = line.trim_start();
+        if t.starts_with("endpoint")
+            || (t.starts_with("gcs") && t.contains('='))
+            || t.starts_with("tlog")
+            || t.starts_with("# tlog")
+        {
+            continue;
+        }
+        out.push_str(line);
+        out.push('\n');
+        if t.starts_with("[[boat]]") {
+            out.push_str(&format!("endpoint = \"udpout:{}\"\n", boats[k]));
+            k += 1;
+        }
+        if t.starts_with("[bridge]") {
+            let list: Vec<String> = gcs.iter().map(|g| format!("\"{g}\"")).collect();
+            out.push_str(&format!("gcs = [{}]\n", list.join(", ")));
+            if let Some(p) = tlog {
+                out.push_str(&format!("tlog = \"{}\"\n", p.display()));
+            }
+        }
+    }
+    out
+}
+
+/// A running `flotilla run` and its ground-station addresses.
+#[derive(Debug)]
+pub struct Bridge {
+    /// The process.
+    pub proc: Proc,
+    /// The GCS ports it printed (`gcs udp ADDR`).
+    pub gcs: Vec<SocketAddr>,
+}
+
+/// Start `flotilla run --config FILE [extra...]` and read its `gcs udp ADDR` lines.
+///
+/// # Panics
+/// If it does not print `n_gcs` lines within 20 s.
+#[must_use]
+pub fn start_bridge(config: &Path, n_gcs: usize, extra: &[&str]) -> Bridge {
+    let mut cmd = Command::new(flotilla_bin());
+    cmd.arg("run").arg("--config").arg(config).args(extra);
+    let proc = Proc::spawn(cmd);
+    let mut gcs = Vec::new();
+    for _ in 0..n_gcs {
+        let line = proc
+            .line_matching(Duration::from_secs(20), |l| l.starts_with("gcs udp "))
+            .expect("flotilla run prints `gcs udp ADDR` within 20 s");
+        gcs.push(line[8..].trim().parse().expect("gcs address"));
+    }
+    Bridge { proc, gcs }
+}
+
+/// A received frame.
+#[derive(Debug, Clone)]
+pub struct Rx {
+    /// Sender system id.
+    pub sysid: u8,
+    /// Sender component id.
+    pub compid: u8,
+    /// The message (None if it did not decode).
+    pub msg: Option<MavMessage>,
+    /// When it arrived.
+    pub at: Instant,
+}
+
+/// Parse every frame of a byte chunk.
+#[must_use]
+pub fn parse_frames(buf: &[u8]) -> Vec<(u8, u8, Option<MavMessage>)> {
+    let mut r = MavlinkReader::new(buf);
+    let mut out = Vec::new();
+    while let Ok(raw) = r.read_any_raw_message::<MavMessage>() {
+        let msg = MavMessage::parse(raw.version(), raw.message_id(), raw.payload()).ok();
+        let sysid = u8::try_from(raw.system_id()).unwrap_or(0);
+        let compid = match &raw {
+            MAVLinkMessageRaw::V1(m) => m.component_id(),
+            MAVLinkMessageRaw::V2(m) => m.component_id(),
+        };
+        out.push((sysid, compid, msg));
+    }
+    out
+}
+
+/// A minimal ground station (or extra peer) on a UDP socket.
+#[derive(Debug)]
+pub struct Gcs {
+    sock: UdpSocket,
+    peer: SocketAddr,
+    sysid: u8,
+    seq: u8,
+}
+
+impl Gcs {
+    /// Connect from an ephemeral loopback port to `peer` as system `sysid`, component 190.
+    ///
+    /// # Panics
+    /// If the socket cannot be made.
+    #[must_use]
+    pub fn new(peer: SocketAddr, sysid: u8) -> Self {
+        let sock = UdpSocket::bind("127.0.0.1:0").expect("bind");
+        sock.set_read_timeout(Some(Duration::from_millis(50)))
+            .expect("timeout");
+        Self {
+            sock,
+            peer,
+            sysid,
+            seq: 0,
+        }
+    }
+
+    /// Send one message.
+    pub fn send(&mut self, msg: &MavMessage) {
+        let mut raw = MAVLinkV2MessageRaw::new();
+        raw.serialize_message(
+            MavHeader {
+                system_id: u32::from(self.sysid),
+                component_id: 190,
+                sequence: self.seq,
+            },
+            msg,
+        );
+        self.seq = self.seq.wrapping_add(1);
+        let _ = self.sock.send_to(raw.raw_bytes(), self.peer);
+    }
+
+    /// A GCS heartbeat (announces this peer to the bridge or a boat).
+    pub fn heartbeat(&mut self) {
+        use mavlink::dialects::ardupilotmega::{
+            MavAutopilot, MavModeFlag, MavState, MavType, HEARTBEAT_DATA,
+        };
+        self.send(&MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 0,
+            mavtype: MavType::MAV_TYPE_GCS,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+            base_mode: MavModeFlag::empty(),
+            system_status: MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+        }));
+    }
+
+    /// Frames received within `timeout` (heartbeating once a second meanwhile).
+    pub fn recv_for(&mut self, timeout: Duration) -> Vec<Rx> {
+        let mut out = Vec::new();
+        self.recv_until(timeout, |rx| {
+            out.push(rx.clone());
+            false
+        });
+        out
+    }
+
+    /// Receive until `pred` returns true (returns that frame) or `timeout` passes.
+    pub fn recv_until(
+        &mut self,
+        timeout: Duration,
+        mut pred: impl FnMut(&Rx) -> bool,
+    ) -> Option<Rx> {
+        let deadline = Instant::now() + timeout;
+        let mut last_hb = Instant::now() - Duration::from_secs(2);
+        let mut buf = [0u8; 65536];
+        while Instant::now() < deadline {
+            if last_hb.elapsed() > Duration::from_secs(1) {
+                self.heartbeat();
+                last_hb = Instant::now();
+            }
+            let Ok((n, _)) = self.sock.recv_from(&mut buf) else {
+                continue;
+            };
+            let at = Instant::now();
+            for (sysid, compid, msg) in parse_frames(&buf[..n]) {
+                let rx = Rx {
+                    sysid,
+                    compid,
+                    msg,
+                    at,
+                };
+                if pred(&rx) {
+                    return Some(rx);
+                }
+            }
+        }
+        None
+    }
+}
+
+/// A `.tlog` record: microseconds since the epoch and one frame.
+#[must_use]
+pub fn read_tlog(path: &Path) -> Vec<(u64, u8, u8, Option<MavMessage>)> {
+    let bytes = std::fs::read(path).unwrap_or_default();
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i + 8 < bytes.len() {
+        let t = u64::from_be_bytes(bytes[i..i + 8].try_into().expect("8 bytes"));
+        let rest = &bytes[i + 8..];
+        let len = match rest.first() {
+            Some(0xfd) if rest.len() > 2 => {
+                let signed = rest.get(2).is_some_and(|f| f & 1 == 1);
+                12 + usize::from(rest[1]) + if signed { 13 } else { 0 }
+            }
+            Some(0xfe) if rest.len() > 1 => 8 + usize::from(rest[1]),
+            _ => break,
+        };
+        if rest.len() < len {
+            break;
+        }
+        for (s, c, m) in parse_frames(&rest[..len]) {
+            out.push((t, s, c, m));
+        }
+        i += 8 + len;
+    }
+    out
+}
+
+/// A UDP relay between a bridge (client side) and one boat: forwards both ways until cut, so
+/// a test can silence one boat's telemetry. Runs on its own thread, stops when dropped.
+#[derive(Debug)]
+pub struct Relay {
+    /// Where the bridge should send (the relay's address).
+    pub addr: SocketAddr,
+    cut: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl Relay {
+    /// Relay to `boat`.
+    ///
+    /// # Panics
+    /// If the socket cannot be bound.
+    #[must_use]
+    pub fn new(boat: SocketAddr) -> Self {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let front = UdpSocket::bind("127.0.0.1:0").expect("bind relay");
+        let back = UdpSocket::bind("127.0.0.1:0").expect("bind relay");
+        front
+            .set_read_timeout(Some(Duration::from_millis(5)))
+            .expect("timeout");
+        back.set_read_timeout(Some(Duration::from_millis(5)))
+            .expect("timeout");
+        let addr = front.local_addr().expect("addr");
+        let cut = std::sync::Arc::new(AtomicBool::new(false));
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let (c, s) = (cut.clone(), stop.clone());
+        std::thread::spawn(move || {
+            let mut client: Option<SocketAddr> = None;
+            let mut buf = [0u8; 65536];
+            while !s.load(Ordering::Relaxed) {
+                while let Ok((n, from)) = front.recv_from(&mut buf) {
+                    client = Some(from);
+                    let _ = back.send_to(&buf[..n], boat);
+                }
+                while let Ok((n, _)) = back.recv_from(&mut buf) {
+                    if let (Some(cl), false) = (client, c.load(Ordering::Relaxed)) {
+                        let _ = front.send_to(&buf[..n], cl);
+                    }
+                }
+            }
+        });
+        Self { addr, cut, stop }
+    }
+
+    /// Stop forwarding the boat's frames to the bridge (the bridge's still reach the boat).
+    pub fn cut(&self) {
+        self.cut.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Forward again (the link is back).
+    pub fn restore(&self) {
+        self.cut.store(false, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+impl Drop for Relay {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+}

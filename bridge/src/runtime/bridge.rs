@@ -1,0 +1,742 @@
+//! The running bridge: link tasks (one per endpoint, each with its own UDP socket and peer
+//! map), the router task (the only writer of sockets and of the `.tlog`), one task per boat
+//! ([`super::boat`]), a CSV writer, and the coordinator (heartbeat, ground-station commands,
+//! NAMED_VALUE_FLOAT, engage/start, Ctrl-C).
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime};
+
+use mavlink::dialects::ardupilotmega::{
+    MavAutopilot, MavCmd, MavModeFlag, MavResult, MavSeverity, MavState, MavType, COMMAND_ACK_DATA,
+    HEARTBEAT_DATA, NAMED_VALUE_FLOAT_DATA, STATUSTEXT_DATA,
+};
+use tokio::net::UdpSocket;
+use tokio::sync::{mpsc, oneshot, watch};
+use tracing::{debug, info, warn};
+
+use super::boat::{
+    run_boat, BoatCmd, BoatContext, BoatSnapshot, Dest, HoldReason, Outgoing, Phase, StateRecord,
+};
+use super::route::{FrameKind, LinkId, LinkRole, Route, RouteTable};
+use super::settings::{OnBoatLost, RunSettings};
+use super::tlog::Tlog;
+use super::wire::{char_array, encode, parse_datagram, Endpoint, Frame, Msg};
+
+/// The bridge's component id (MAV_COMP_ID_ONBOARD_COMPUTER).
+pub const BRIDGE_COMPID: u8 = 191;
+
+/// Why the bridge could not start or stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum BridgeError {
+    /// A socket could not be bound.
+    #[error("endpoint {endpoint}: {source}")]
+    Bind {
+        /// The endpoint.
+        endpoint: String,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// The transport is parsed but not implemented.
+    #[error("endpoint {endpoint}: tcp and serial links are not implemented yet (use udpin/udpout, or mavlink-router in front)")]
+    Unsupported {
+        /// The endpoint.
+        endpoint: String,
+    },
+    /// The `.tlog` or CSV could not be written.
+    #[error("{0}")]
+    Log(String),
+}
+
+/// A frame received by a link.
+#[derive(Debug)]
+struct Received {
+    link: LinkId,
+    frames: Vec<Frame>,
+}
+
+/// Handle of a running bridge.
+#[derive(Debug)]
+pub struct RunningBridge {
+    /// Every boat's snapshot.
+    pub snapshots: Vec<watch::Receiver<BoatSnapshot>>,
+    /// Local addresses of the links, in link order (boats' distinct endpoints, then GCS).
+    pub local_addrs: Vec<SocketAddr>,
+    /// Ground-station links' local addresses.
+    pub gcs_addrs: Vec<SocketAddr>,
+    stop: Option<oneshot::Sender<()>>,
+    done: tokio::task::JoinHandle<Result<(), BridgeError>>,
+}
+
+impl RunningBridge {
+    /// Ask for a clean stop (neutral + HOLD for every boat) and wait for it.
+    ///
+    /// # Errors
+    /// The bridge's own error, if it failed.
+    pub async fn shutdown(mut self) -> Result<(), BridgeError> {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        self.wait().await
+    }
+
+    /// Wait until the bridge stops by itself (stop_after_s) or fails.
+    ///
+    /// # Errors
+    /// The bridge's own error.
+    pub async fn wait(&mut self) -> Result<(), BridgeError> {
+        match (&mut self.done).await {
+            Ok(r) => r,
+            Err(e) => Err(BridgeError::Log(format!("bridge task: {e}"))),
+        }
+    }
+
+    /// Whether the bridge has stopped.
+    #[must_use]
+    pub fn is_finished(&self) -> bool {
+        self.done.is_finished()
+    }
+
+    /// A sender that stops the bridge cleanly when fired.
+    pub fn take_stop(&mut self) -> Option<oneshot::Sender<()>> {
+        self.stop.take()
+    }
+}
+
+async fn bind(ep: &Endpoint) -> Result<(UdpSocket, Option<SocketAddr>), BridgeError> {
+    let err = |source| BridgeError::Bind {
+        endpoint: ep.to_string(),
+        source,
+    };
+    match ep {
+        Endpoint::UdpIn(addr) => Ok((UdpSocket::bind(addr).await.map_err(err)?, None)),
+        Endpoint::UdpOut(addr) => {
+            let local: SocketAddr = if addr.is_ipv4() {
+                "0.0.0.0:0".parse().expect("literal")
+            } else {
+                "[::]:0".parse().expect("literal")
+            };
+            Ok((UdpSocket::bind(local).await.map_err(err)?, Some(*addr)))
+        }
+        Endpoint::Tcp(_) | Endpoint::Serial { .. } => Err(BridgeError::Unsupported {
+            endpoint: ep.to_string(),
+        }),
+    }
+}
+
+/// One UDP link: receives datagrams into the router, sends what the router gives it to every
+/// peer (the fixed target for udpout, every peer heard within 30 s for udpin).
+async fn run_link(
+    id: LinkId,
+    sock: UdpSocket,
+    target: Option<SocketAddr>,
+    to_router: mpsc::Sender<Received>,
+    mut outbound: mpsc::Receiver<Arc<Vec<u8>>>,
+) {
+    let mut peers: HashMap<SocketAddr, Instant> = HashMap::new();
+    let mut buf = vec![0u8; 65536];
+    loop {
+        tokio::select! {
+            r = sock.recv_from(&mut buf) => match r {
+                Ok((n, from)) => {
+                    peers.insert(from, Instant::now());
+                    let frames = parse_datagram(&buf[..n]);
+                    if !frames.is_empty() && to_router.send(Received { link: id, frames }).await.is_err() {
+                        break;
+                    }
+                }
+                // Transient on UDP (e.g. ICMP port unreachable surfaced by the OS): carry on.
+                Err(e) => debug!(link = id, "recv: {e}"),
+            },
+            b = outbound.recv() => {
+                let Some(bytes) = b else { break };
+                if let Some(t) = target {
+                    if let Err(e) = sock.send_to(&bytes, t).await {
+                        debug!(link = id, "send to {t}: {e}");
+                    }
+                } else {
+                    let now = Instant::now();
+                    peers.retain(|_, seen| now.duration_since(*seen) < Duration::from_secs(30));
+                    for p in peers.keys() {
+                        if let Err(e) = sock.send_to(&bytes, p).await {
+                            debug!(link = id, "send to {p}: {e}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Stream-rate requests (the bridge sets GLOBAL_POSITION_INT 33, LOCAL_POSITION_NED 32 and
+/// ATTITUDE 30 itself).
+#[allow(deprecated)] // REQUEST_DATA_STREAM is deprecated, and still what MAVProxy and QGC send
+fn frame_kind(f: &Frame) -> FrameKind {
+    let controlled = |id: f32| [30.0, 32.0, 33.0].contains(&id.round());
+    match &f.msg {
+        Some(Msg::REQUEST_DATA_STREAM(_)) => FrameKind::StreamRate,
+        Some(Msg::COMMAND_LONG(c))
+            if c.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL && controlled(c.param1) =>
+        {
+            FrameKind::StreamRate
+        }
+        Some(Msg::COMMAND_INT(c))
+            if c.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL && controlled(c.param1) =>
+        {
+            FrameKind::StreamRate
+        }
+        _ => FrameKind::Other,
+    }
+}
+
+/// The router: the only place frames are encoded, sent and logged.
+struct Router {
+    table: RouteTable,
+    links: Vec<mpsc::Sender<Arc<Vec<u8>>>>,
+    boats: Vec<mpsc::Sender<Frame>>,
+    bridge_cmds: mpsc::Sender<Frame>,
+    tlog: Option<Tlog>,
+    bridge_sysid: u8,
+    seq: u8,
+    /// Last forward to the ground stations of each high-rate (sysid, msgid).
+    gcs_decimate: HashMap<(u8, u32), Instant>,
+}
+
+/// Streams the bridge asks for at the control rate (up to 200 Hz); ground stations get them at
+/// most every [`GCS_STREAM_PERIOD`], unchanged otherwise.
+const HIGH_RATE: [u32; 3] = [30, 32, 33];
+/// 10 Hz of each high-rate stream per boat to the ground stations.
+const GCS_STREAM_PERIOD: Duration = Duration::from_millis(100);
+
+impl Router {
+    /// Whether this boat frame may go to the ground stations now (rate limit of high-rate
+    /// streams).
+    fn gcs_due(&mut self, f: &Frame) -> bool {
+        if !HIGH_RATE.contains(&f.msgid) {
+            return true;
+        }
+        let now = Instant::now();
+        match self.gcs_decimate.get(&(f.sysid, f.msgid)) {
+            Some(t) if now.duration_since(*t) < GCS_STREAM_PERIOD => false,
+            _ => {
+                self.gcs_decimate.insert((f.sysid, f.msgid), now);
+                true
+            }
+        }
+    }
+
+    fn log(&mut self, bytes: &[u8]) {
+        if let Some(t) = &mut self.tlog {
+            if let Err(e) = t.write(SystemTime::now(), bytes) {
+                warn!("{e}; tlog off");
+                self.tlog = None;
+            }
+        }
+    }
+
+    fn send_links(&self, links: &[LinkId], bytes: &Arc<Vec<u8>>) {
+        for l in links {
+            // A full link queue means the socket cannot keep up: drop, as a radio would.
+            let _ = self.links[*l].try_send(Arc::clone(bytes));
+        }
+    }
+
+    fn received(&mut self, r: Received) {
+        for f in r.frames {
+            self.table.learn(r.link, f.sysid);
+            self.log(&f.bytes);
+            let route = self
+                .table
+                .route(r.link, f.sysid, f.compid, f.target(), frame_kind(&f));
+            match route {
+                Route::Drop => {}
+                Route::Boat { boat, forward } => {
+                    if !forward.is_empty() && self.gcs_due(&f) {
+                        self.send_links(&forward, &Arc::new(f.bytes.clone()));
+                    }
+                    let _ = self.boats[boat].try_send(f);
+                }
+                Route::Bridge { forward } => {
+                    self.send_links(&forward, &Arc::new(f.bytes.clone()));
+                    if f.target().is_some_and(|t| t.0 == self.bridge_sysid) {
+                        let _ = self.bridge_cmds.try_send(f);
+                    }
+                }
+                Route::Forward(links) => self.send_links(&links, &Arc::new(f.bytes)),
+            }
+        }
+    }
+
+    fn outgoing(&mut self, o: &Outgoing) {
+        let bytes = Arc::new(encode(self.bridge_sysid, BRIDGE_COMPID, self.seq, &o.msg));
+        self.seq = self.seq.wrapping_add(1);
+        self.log(&bytes);
+        let links = match o.dest {
+            Dest::Link(l) => vec![l],
+            Dest::Gcs => self.table.links(LinkRole::Gcs),
+            Dest::All => (0..self.links.len()).collect(),
+        };
+        self.send_links(&links, &bytes);
+    }
+}
+
+/// Start the bridge on the current tokio runtime.
+///
+/// `records` receives every controller step (the CSV and the demo's metrics).
+///
+/// # Errors
+/// [`BridgeError`] if a socket cannot be bound or a log cannot be created.
+pub async fn start(
+    settings: RunSettings,
+    records: Option<mpsc::UnboundedSender<StateRecord>>,
+) -> Result<RunningBridge, BridgeError> {
+    let n = settings.boats.len();
+    // Links: one per distinct boat endpoint, then the ground stations.
+    let mut endpoints: Vec<Endpoint> = Vec::new();
+    let mut boat_link = Vec::with_capacity(n);
+    for b in &settings.boats {
+        let id = match endpoints.iter().position(|e| *e == b.endpoint) {
+            Some(id) => id,
+            None => {
+                endpoints.push(b.endpoint.clone());
+                endpoints.len() - 1
+            }
+        };
+        boat_link.push(id);
+    }
+    let n_boat_links = endpoints.len();
+    endpoints.extend(settings.gcs.iter().cloned());
+    let roles: Vec<LinkRole> = (0..endpoints.len())
+        .map(|l| {
+            if l < n_boat_links {
+                LinkRole::Boat
+            } else {
+                LinkRole::Gcs
+            }
+        })
+        .collect();
+
+    let (rx_tx, mut rx_rx) = mpsc::channel::<Received>(4096);
+    let mut link_txs = Vec::new();
+    let mut local_addrs = Vec::new();
+    let mut sockets = Vec::new();
+    for ep in &endpoints {
+        let (sock, target) = bind(ep).await?;
+        local_addrs.push(sock.local_addr().map_err(|source| BridgeError::Bind {
+            endpoint: ep.to_string(),
+            source,
+        })?);
+        sockets.push((sock, target));
+    }
+    let mut link_tasks = Vec::new();
+    for (id, (sock, target)) in sockets.into_iter().enumerate() {
+        let (tx, rx) = mpsc::channel(4096);
+        link_txs.push(tx);
+        link_tasks.push(AbortOnDrop(tokio::spawn(run_link(
+            id,
+            sock,
+            target,
+            rx_tx.clone(),
+            rx,
+        ))));
+    }
+    drop(rx_tx);
+
+    let tlog = match &settings.tlog {
+        Some(p) => Some(Tlog::create(p).map_err(|e| BridgeError::Log(e.to_string()))?),
+        None => None,
+    };
+
+    // Boat tasks.
+    let (out_tx, mut out_rx) = mpsc::channel::<Outgoing>(8192);
+    let mut snap_txs = Vec::new();
+    let mut snapshots = Vec::new();
+    for _ in 0..n {
+        let (tx, rx) = watch::channel(BoatSnapshot::default());
+        snap_txs.push(tx);
+        snapshots.push(rx);
+    }
+    let (csv_tx, csv_task) = match &settings.states_csv {
+        Some(p) => {
+            let (tx, rx) = mpsc::unbounded_channel();
+            let task = spawn_csv(p, rx, records.clone())?;
+            (Some(tx), Some(task))
+        }
+        None => (records.clone(), None),
+    };
+    let ctx = BoatContext {
+        bridge_sysid: settings.bridge_sysid,
+        origin: settings.origin,
+        telemetry_rate_hz: settings.telemetry_rate_hz,
+        position_timeout: Duration::from_secs_f64(settings.position_timeout_s),
+        leader: Arc::new(settings.leader.clone()),
+        start_delay_s: settings.start_delay_s,
+        snapshots: snapshots.clone(),
+        mus: settings.boats.iter().map(|b| b.mu).collect(),
+        lockstep: settings.lockstep,
+        published: Arc::new(tokio::sync::Notify::new()),
+        set_params: settings.set_params.clone(),
+    };
+    let mut boat_frame_txs = Vec::new();
+    let mut boat_cmd_txs = Vec::new();
+    let mut boat_tasks = Vec::new();
+    for (b, snap_tx) in settings.boats.iter().zip(snap_txs) {
+        let (ftx, frx) = mpsc::channel(4096);
+        let (ctx_tx, crx) = mpsc::channel(64);
+        boat_frame_txs.push(ftx);
+        boat_cmd_txs.push(ctx_tx);
+        boat_tasks.push(AbortOnDrop(tokio::spawn(run_boat(
+            b.clone(),
+            ctx.clone(),
+            boat_link[b.index],
+            frx,
+            crx,
+            out_tx.clone(),
+            snap_tx,
+            csv_tx.clone(),
+        ))));
+    }
+    drop(csv_tx);
+
+    let (bridge_cmd_tx, mut bridge_cmd_rx) = mpsc::channel::<Frame>(256);
+    let sysids: Vec<u8> = settings.boats.iter().map(|b| b.sysid).collect();
+    let mut router = Router {
+        table: RouteTable::new(roles, &sysids, settings.bridge_sysid),
+        links: link_txs,
+        boats: boat_frame_txs,
+        bridge_cmds: bridge_cmd_tx,
+        tlog,
+        bridge_sysid: settings.bridge_sysid,
+        seq: 0,
+        gcs_decimate: HashMap::new(),
+    };
+    let router_task = tokio::spawn(async move {
+        let mut flush = tokio::time::interval(Duration::from_secs(1));
+        loop {
+            tokio::select! {
+                biased;
+                o = out_rx.recv() => match o {
+                    Some(o) => router.outgoing(&o),
+                    None => break,
+                },
+                r = rx_rx.recv() => match r {
+                    Some(r) => router.received(r),
+                    None => break,
+                },
+                _ = flush.tick() => {
+                    if let Some(t) = &mut router.tlog { let _ = t.flush(); }
+                }
+            }
+        }
+        if let Some(t) = &mut router.tlog {
+            let _ = t.flush();
+        }
+        // Give the link tasks a moment to put the last frames on the wire.
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        drop(router);
+    });
+
+    let (stop_tx, mut stop_rx) = oneshot::channel::<()>();
+    let gcs_addrs = local_addrs[n_boat_links..].to_vec();
+    let snaps = snapshots.clone();
+    let coord = Coordinator {
+        s: settings,
+        out: out_tx,
+        cmds: boat_cmd_txs,
+        snaps: snapshots.clone(),
+        engaged: false,
+        started: false,
+        stop_held: false,
+    };
+    let done = tokio::spawn(async move {
+        let mut coord = coord;
+        let result = coord.run(&mut stop_rx, &mut bridge_cmd_rx).await;
+        coord.shutdown().await;
+        drop(coord);
+        drop(boat_tasks);
+        let _ = router_task.await;
+        drop(link_tasks);
+        if let Some(t) = csv_task {
+            let _ = t.await;
+        }
+        result
+    });
+    Ok(RunningBridge {
+        snapshots: snaps,
+        local_addrs,
+        gcs_addrs,
+        stop: Some(stop_tx),
+        done,
+    })
+}
+
+/// Aborts its task when dropped (STYLE: tasks die with their handle).
+#[derive(Debug)]
+struct AbortOnDrop<T>(tokio::task::JoinHandle<T>);
+
+impl<T> Drop for AbortOnDrop<T> {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+fn spawn_csv(
+    path: &Path,
+    mut rx: mpsc::UnboundedReceiver<StateRecord>,
+    tee: Option<mpsc::UnboundedSender<StateRecord>>,
+) -> Result<tokio::task::JoinHandle<()>, BridgeError> {
+    let mut w = csv::Writer::from_path(path)
+        .map_err(|e| BridgeError::Log(format!("{}: {e}", path.display())))?;
+    let header = [
+        "boat",
+        "t_s",
+        "time_boot_ms",
+        "x_m",
+        "y_m",
+        "psi_rad",
+        "x_d_m",
+        "y_d_m",
+        "psi_d_rad",
+        "tau_u_n",
+        "tau_v_n",
+        "tau_r_nm",
+        "tau_c_u_n",
+        "tau_c_v_n",
+        "tau_c_r_nm",
+        "z1_x_m",
+        "z1_y_m",
+        "z1_psi_rad",
+        "blf_ratio",
+        "u_hat_mps",
+        "v_hat_mps",
+        "r_hat_radps",
+        "f_hat_u_n",
+        "f_hat_v_n",
+        "f_hat_r_nm",
+    ];
+    w.write_record(header)
+        .map_err(|e| BridgeError::Log(format!("{}: {e}", path.display())))?;
+    Ok(tokio::task::spawn_blocking(move || {
+        while let Some(r) = rx.blocking_recv() {
+            let o = &r.out;
+            let mut row = vec![
+                (r.boat + 1).to_string(),
+                format!("{:.4}", r.t_s),
+                r.time_boot_ms.to_string(),
+            ];
+            for v in [&r.eta, &r.eta_d, &o.tau, &o.tau_cmd, &o.z1] {
+                row.extend(v.iter().map(|x| format!("{x:.6}")));
+            }
+            row.push(format!("{:.6}", o.blf_ratio));
+            for v in [&o.nu_hat, &o.f_hat] {
+                row.extend(v.iter().map(|x| format!("{x:.6}")));
+            }
+            if w.write_record(&row).is_err() {
+                break;
+            }
+            if let Some(t) = &tee {
+                let _ = t.send(r);
+            }
+        }
+        let _ = w.flush();
+    }))
+}
+
+struct Coordinator {
+    s: RunSettings,
+    out: mpsc::Sender<Outgoing>,
+    cmds: Vec<mpsc::Sender<BoatCmd>>,
+    snaps: Vec<watch::Receiver<BoatSnapshot>>,
+    engaged: bool,
+    started: bool,
+    stop_held: bool,
+}
+
+impl Coordinator {
+    async fn send(&self, dest: Dest, msg: Msg) {
+        let _ = self.out.send(Outgoing { dest, msg }).await;
+    }
+
+    async fn statustext(&self, severity: MavSeverity, text: &str) {
+        info!("{text}");
+        self.send(
+            Dest::Gcs,
+            Msg::STATUSTEXT(STATUSTEXT_DATA {
+                severity,
+                text: char_array(text),
+            }),
+        )
+        .await;
+    }
+
+    async fn heartbeat(&self) {
+        let active = self.engaged;
+        self.send(
+            Dest::All,
+            Msg::HEARTBEAT(HEARTBEAT_DATA {
+                custom_mode: 0,
+                mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+                autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+                base_mode: MavModeFlag::empty(),
+                system_status: if active {
+                    MavState::MAV_STATE_ACTIVE
+                } else {
+                    MavState::MAV_STATE_STANDBY
+                },
+                mavlink_version: 3,
+            }),
+        )
+        .await;
+    }
+
+    async fn engage(&mut self) {
+        self.engaged = true;
+        self.stop_held = false;
+        self.statustext(
+            MavSeverity::MAV_SEVERITY_NOTICE,
+            "flotilla: engaging every boat",
+        )
+        .await;
+        for c in &self.cmds {
+            let _ = c.send(BoatCmd::Engage).await;
+        }
+    }
+
+    async fn hold_all(&mut self, why: &str) {
+        self.engaged = false;
+        for c in &self.cmds {
+            let _ = c.send(BoatCmd::Hold(why.to_owned())).await;
+        }
+    }
+
+    async fn named_values(&self) {
+        for (i, s) in self.snaps.iter().enumerate() {
+            let s = s.borrow().clone();
+            if s.steps == 0 {
+                continue;
+            }
+            let t_ms = s.time_boot_ms;
+            let values = [
+                ("blf", s.blf_ratio),
+                ("err", s.tracking_error_m),
+                ("fu", s.tau[0]),
+                ("fv", s.tau[1]),
+                ("fr", s.tau[2]),
+            ];
+            for (name, v) in values {
+                self.send(
+                    Dest::Gcs,
+                    Msg::NAMED_VALUE_FLOAT(NAMED_VALUE_FLOAT_DATA {
+                        time_boot_ms: t_ms,
+                        value: v as f32,
+                        name: char_array(&format!("b{}_{name}", i + 1)),
+                    }),
+                )
+                .await;
+            }
+        }
+    }
+
+    /// A command addressed to the bridge: ARM_DISARM 1 engages every boat and starts the
+    /// leader, 0 holds every boat; MISSION_START starts the leader.
+    async fn bridge_command(&mut self, f: &Frame) {
+        let Some(Msg::COMMAND_LONG(c)) = &f.msg else {
+            return;
+        };
+        let result = match c.command {
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM if c.param1 >= 0.5 => {
+                self.engage().await;
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
+                self.hold_all("held by the ground station").await;
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_MISSION_START => {
+                self.start().await;
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            _ => MavResult::MAV_RESULT_UNSUPPORTED,
+        };
+        self.send(
+            Dest::Gcs,
+            Msg::COMMAND_ACK(COMMAND_ACK_DATA {
+                command: c.command,
+                result,
+            }),
+        )
+        .await;
+    }
+
+    async fn start(&mut self) {
+        if !self.started {
+            self.started = true;
+            self.statustext(MavSeverity::MAV_SEVERITY_NOTICE, "flotilla: leader started")
+                .await;
+            for c in &self.cmds {
+                let _ = c.send(BoatCmd::Start).await;
+            }
+        }
+    }
+
+    async fn run(
+        &mut self,
+        stop: &mut oneshot::Receiver<()>,
+        bridge_cmds: &mut mpsc::Receiver<Frame>,
+    ) -> Result<(), BridgeError> {
+        let mut hb = tokio::time::interval(Duration::from_secs(1));
+        let nv_period = Duration::from_secs_f64(1.0 / self.s.named_value_rate_hz.max(0.1));
+        let mut nv = tokio::time::interval(nv_period);
+        let mut poll = tokio::time::interval(Duration::from_millis(20));
+        loop {
+            tokio::select! {
+                _ = &mut *stop => return Ok(()),
+                _ = hb.tick() => self.heartbeat().await,
+                _ = nv.tick() => self.named_values().await,
+                f = bridge_cmds.recv() => if let Some(f) = f { self.bridge_command(&f).await },
+                _ = poll.tick() => {
+                    let snaps: Vec<BoatSnapshot> = self.snaps.iter().map(|s| s.borrow().clone()).collect();
+                    let all_ready = snaps.iter().all(|s| matches!(s.phase, Phase::Ready | Phase::Engaged));
+                    if self.s.arm && !self.engaged && !self.stop_held && all_ready {
+                        self.engage().await;
+                    }
+                    if self.engaged && !self.started && snaps.iter().all(|s| s.driving_ready) {
+                        self.start().await;
+                    }
+                    let held = snaps.iter().position(|s| matches!(s.phase, Phase::Held(HoldReason::Stale | HoldReason::Controller(_))));
+                    if let Some(h) = held {
+                        if self.s.on_boat_lost == OnBoatLost::Stop && !self.stop_held {
+                            self.stop_held = true;
+                            self.hold_all(&format!("boat {} failsafe: every boat stops", h + 1)).await;
+                        }
+                    }
+                    if let Some(limit) = self.s.stop_after_s {
+                        if snaps.iter().all(|s| s.leader_t_s.is_some_and(|t| t >= limit)) {
+                            return Ok(());
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    async fn shutdown(&mut self) {
+        let mut waits = Vec::new();
+        for c in &self.cmds {
+            let (tx, rx) = oneshot::channel();
+            if c.send(BoatCmd::Shutdown(tx)).await.is_ok() {
+                waits.push(rx);
+            }
+        }
+        for w in waits {
+            let _ = tokio::time::timeout(Duration::from_secs(1), w).await;
+        }
+        self.statustext(
+            MavSeverity::MAV_SEVERITY_NOTICE,
+            "flotilla: stopped, every boat held",
+        )
+        .await;
+    }
+}

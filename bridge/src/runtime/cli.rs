@@ -1,0 +1,317 @@
+//! `flotilla run` and `flotilla demo`: arguments and entry points.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use super::geo::Origin;
+use super::output::Profile;
+use super::settings::{BoatSettings, OnBoatLost, Problem, RunSettings, SettingsError};
+use super::wire::Endpoint;
+use crate::config::Config;
+
+/// Arguments of `flotilla run`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// The swarm's config file (TOML; see config/sim-swarm.toml).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Engage every boat (set its mode and arm it) and start the leader as soon as all boats
+    /// are ready. Without it the bridge waits for a ground station's ARM command addressed to
+    /// the bridge's system id.
+    #[arg(long)]
+    pub arm: bool,
+    /// Write the controllers' states to this CSV file.
+    #[arg(long)]
+    pub states_csv: Option<PathBuf>,
+    /// Write the .tlog here (overrides [bridge] tlog).
+    #[arg(long)]
+    pub tlog: Option<PathBuf>,
+    /// Stop by itself once the leader's time reaches this many seconds (vehicle time).
+    #[arg(long)]
+    pub stop_after_s: Option<f64>,
+    /// The boats are `flotilla-sim --lockstep --lockstep-step-ms 1000/telemetry_rate_hz`: the
+    /// bridge sends one setpoint per pose, and each advances a boat's clock by one period.
+    #[arg(long)]
+    pub lockstep: bool,
+    /// Set this parameter on every boat at connect (repeatable), e.g. MOT_SLEWRATE=0. The
+    /// checks then run on the values the boat reports back.
+    #[arg(long, value_parser = parse_param)]
+    pub set_param: Vec<(String, f32)>,
+    /// More log output (-v info per event, -vv debug); RUST_LOG overrides.
+    #[arg(short, long, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+}
+
+/// Arguments of `flotilla demo`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DemoArgs {
+    /// Number of simulated boats (1..=6, the paper's first n boats).
+    #[arg(long, default_value_t = 6)]
+    pub boats: usize,
+    /// Run the simulator at this fixed speedup instead of in lockstep. Lockstep (the default)
+    /// runs as fast as the machine allows; its figures vary slightly with scheduling.
+    #[arg(long)]
+    pub speedup: Option<f64>,
+    /// Scenario length in vehicle seconds (default: the paper's 400 s).
+    #[arg(long)]
+    pub duration_s: Option<f64>,
+    /// Telemetry rate asked of each boat (Hz, vehicle time); the law runs once per pose, so
+    /// this is also the force update rate. In lockstep 1000 / rate must be whole milliseconds.
+    #[arg(long, default_value_t = 50.0)]
+    pub telemetry_hz: f64,
+    /// Output directory: metrics.json, trajectory.csv, plots, demo.tlog, states.csv.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also open a ground-station port (e.g. udpin:127.0.0.1:14550) to watch it live.
+    #[arg(long)]
+    pub gcs: Vec<String>,
+    /// More log output (-v, -vv); RUST_LOG overrides.
+    #[arg(short, long, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+}
+
+fn parse_param(s: &str) -> Result<(String, f32), String> {
+    let (n, v) = s
+        .split_once('=')
+        .ok_or_else(|| format!("`{s}`: expected NAME=VALUE"))?;
+    let v: f32 = v
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}`: VALUE is not a number"))?;
+    if n.is_empty() || n.len() > 16 {
+        return Err(format!("`{s}`: NAME must be 1..=16 characters"));
+    }
+    Ok((n.trim().to_owned(), v))
+}
+
+/// Logging to stderr: `RUST_LOG` if set, else warn / info / debug by `-v` count.
+pub fn init_tracing(verbose: u8) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Build the runtime's settings from a validated config, checking the run-only rules: a
+/// `[bridge]` table, every boat's `sysid` and `endpoint`, distinct system ids, the bridge's id
+/// not a ground station's (245, 255) nor a boat's, known output profiles, endpoints that parse,
+/// positive rates and timeout. Every problem is reported at once.
+///
+/// # Errors
+/// [`SettingsError`] with the key and rule of each problem.
+pub fn settings_from_config(cfg: &Config) -> Result<RunSettings, SettingsError> {
+    let mut problems = Vec::new();
+    let mut bad = |key: String, rule: String| problems.push(Problem { key, rule });
+    let Some(br) = &cfg.bridge else {
+        return Err(SettingsError {
+            origin: cfg.origin.clone(),
+            problems: vec![Problem {
+                key: "bridge".into(),
+                rule: "a [bridge] table is required to run (sysid, origin, gcs, ...)".into(),
+            }],
+        });
+    };
+    if matches!(br.sysid, 0 | 245 | 255) {
+        bad(
+            "bridge.sysid".into(),
+            format!(
+                "{} is reserved (0) or a ground station's (245 MAVSDK, 255 QGC/MAVProxy)",
+                br.sysid
+            ),
+        );
+    }
+    for (key, v) in [
+        ("bridge.telemetry_rate_hz", br.telemetry_rate_hz),
+        ("bridge.position_timeout_s", br.position_timeout_s),
+    ] {
+        if !(v.is_finite() && v > 0.0) {
+            bad(key.into(), format!("must be > 0 (got {v})"));
+        }
+    }
+    let on_boat_lost = match br.on_boat_lost.as_str() {
+        "continue" => OnBoatLost::Continue,
+        "stop" => OnBoatLost::Stop,
+        other => {
+            bad(
+                "bridge.on_boat_lost".into(),
+                format!("\"{other}\": expected \"continue\" or \"stop\""),
+            );
+            OnBoatLost::Continue
+        }
+    };
+    let mut gcs = Vec::new();
+    for (k, g) in br.gcs.iter().enumerate() {
+        match Endpoint::parse(g) {
+            Ok(Endpoint::UdpIn(a)) => gcs.push(Endpoint::UdpIn(a)),
+            Ok(Endpoint::UdpOut(a)) => gcs.push(Endpoint::UdpOut(a)),
+            Ok(_) => bad(
+                format!("bridge.gcs[{k}]"),
+                format!("\"{g}\": only udpin/udpout are implemented"),
+            ),
+            Err(e) => bad(format!("bridge.gcs[{k}]"), e.to_string()),
+        }
+    }
+    let mut boats = Vec::new();
+    let mut seen = std::collections::BTreeMap::new();
+    for (i, b) in cfg.boats.iter().enumerate() {
+        let key = |k: &str| format!("boat[{}].{k}", i + 1);
+        let sysid = match b.sysid {
+            Some(s) => {
+                if let Some(j) = seen.insert(s, i) {
+                    bad(key("sysid"), format!("{s} is also boat[{}]'s", j + 1));
+                }
+                if s == br.sysid {
+                    bad(
+                        key("sysid"),
+                        format!("{s} is the bridge's own id (bridge.sysid)"),
+                    );
+                }
+                s
+            }
+            None => {
+                bad(
+                    key("sysid"),
+                    "required to run: the boat's MAVLink system id".into(),
+                );
+                0
+            }
+        };
+        let endpoint = match &b.endpoint {
+            Some(e) => match Endpoint::parse(e) {
+                Ok(ep @ (Endpoint::UdpIn(_) | Endpoint::UdpOut(_))) => Some(ep),
+                Ok(_) => {
+                    bad(key("endpoint"), format!("\"{e}\": tcp and serial are not implemented yet; use udpin/udpout (e.g. via mavlink-router)"));
+                    None
+                }
+                Err(err) => {
+                    bad(key("endpoint"), err.to_string());
+                    None
+                }
+            },
+            None => {
+                bad(
+                    key("endpoint"),
+                    "required to run: e.g. udpout:127.0.0.1:14560".into(),
+                );
+                None
+            }
+        };
+        let profile = match b
+            .output
+            .as_deref()
+            .map_or(Some(Profile::RcOverride), Profile::parse)
+        {
+            Some(p) => p,
+            None => {
+                bad(
+                    key("output"),
+                    format!(
+                        "\"{}\": expected rc-override, manual-control or guided-velocity",
+                        b.output.as_deref().unwrap_or("")
+                    ),
+                );
+                Profile::RcOverride
+            }
+        };
+        if let Some(endpoint) = endpoint {
+            boats.push(BoatSettings {
+                index: i,
+                name: b.name.clone(),
+                sysid,
+                endpoint,
+                profile,
+                params: cfg.controller_params(i),
+                links: cfg.graph.links(i).clone(),
+                mu: b.offset,
+            });
+        }
+    }
+    if !problems.is_empty() {
+        return Err(SettingsError {
+            origin: cfg.origin.clone(),
+            problems,
+        });
+    }
+    Ok(RunSettings {
+        bridge_sysid: br.sysid,
+        origin: Origin {
+            lat_deg: br.origin_lat_deg,
+            lon_deg: br.origin_lon_deg,
+        },
+        telemetry_rate_hz: br.telemetry_rate_hz,
+        position_timeout_s: br.position_timeout_s,
+        on_boat_lost,
+        gcs,
+        tlog: br.tlog.as_ref().map(PathBuf::from),
+        states_csv: None,
+        leader: cfg.leader.clone(),
+        start_delay_s: cfg.leader_start_delay_s,
+        boats,
+        arm: false,
+        named_value_rate_hz: 5.0,
+        lockstep: false,
+        set_params: Vec::new(),
+        stop_after_s: None,
+    })
+}
+
+/// Run `flotilla run`: until Ctrl-C (every boat gets neutral output and HOLD first) or
+/// `--stop-after-s`.
+///
+/// # Errors
+/// A bad config, a socket that cannot be bound, a log that cannot be written.
+pub fn run(args: RunArgs) -> anyhow::Result<()> {
+    init_tracing(args.verbose);
+    let cfg = Config::load(&args.config).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut settings = settings_from_config(&cfg).map_err(|e| anyhow::anyhow!("{e}"))?;
+    settings.arm = args.arm;
+    if let Some(t) = args.tlog {
+        settings.tlog = Some(t);
+    }
+    settings.states_csv = args.states_csv;
+    settings.stop_after_s = args.stop_after_s;
+    settings.set_params = args.set_param;
+    settings.lockstep = args.lockstep;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("tokio runtime")?;
+    rt.block_on(async move {
+        let mut bridge = super::bridge::start(settings, None).await?;
+        for (i, a) in bridge.local_addrs.iter().enumerate() {
+            tracing::info!("link {i} on {a}");
+        }
+        // Machine-readable for tests and scripts: the ground-station ports.
+        for a in &bridge.gcs_addrs {
+            println!("gcs udp {a}");
+        }
+        let stop = bridge.take_stop();
+        tokio::select! {
+            r = bridge.wait() => r?,
+            _ = tokio::signal::ctrl_c() => {
+                eprintln!("flotilla: Ctrl-C: neutral output and HOLD for every boat");
+                if let Some(s) = stop { let _ = s.send(()); }
+                bridge.wait().await?;
+            }
+        }
+        anyhow::Ok(())
+    })?;
+    Ok(())
+}
+
+/// Run `flotilla demo`.
+///
+/// # Errors
+/// The simulator cannot be started, the bridge fails, or outputs cannot be written.
+pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
+    init_tracing(args.verbose);
+    super::demo::run_demo(&args)
+}
