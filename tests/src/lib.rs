@@ -470,3 +470,156 @@ impl Drop for Relay {
         self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
     }
 }
+
+/// Whole MAVLink frames out of a byte stream (start byte, length, flags: v1 6 + len + 2,
+/// v2 10 + len + 2 [+ 13 signed]); the CRC is left to the receiver. Returns the frames and
+/// keeps the rest in `buf`.
+fn split_stream(buf: &mut Vec<u8>) -> Vec<Vec<u8>> {
+    let mut out = Vec::new();
+    loop {
+        let Some(s) = buf.iter().position(|b| *b == 0xfe || *b == 0xfd) else {
+            buf.clear();
+            return out;
+        };
+        buf.drain(..s);
+        let need = match buf.as_slice() {
+            [0xfe, len, ..] => 8 + usize::from(*len),
+            [0xfd, len, flags, ..] => 12 + usize::from(*len) + if flags & 1 != 0 { 13 } else { 0 },
+            _ => return out,
+        };
+        if buf.len() < need {
+            return out;
+        }
+        out.push(buf.drain(..need).collect());
+    }
+}
+
+/// A TCP server in front of one UDP boat (what mavlink-router or SITL's tcp:5760 look like to
+/// the bridge): accepts one client at a time on 127.0.0.1, sends each frame the client writes
+/// to the boat as one datagram, and writes the boat's datagrams back to the client in 7-byte
+/// pieces (Nagle off) so that the client's reads split frames. Stops when dropped.
+#[derive(Debug)]
+pub struct TcpForwarder {
+    /// The address to give the bridge as `tcp:ADDR`.
+    pub addr: SocketAddr,
+    /// Clients accepted so far.
+    pub accepted: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl TcpForwarder {
+    /// Forward to `boat`.
+    ///
+    /// # Panics
+    /// If the sockets cannot be bound.
+    #[must_use]
+    pub fn new(boat: SocketAddr) -> Self {
+        use std::io::{Read, Write};
+        use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+        use std::sync::Arc;
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind tcp");
+        listener.set_nonblocking(true).expect("nonblocking");
+        let addr = listener.local_addr().expect("addr");
+        let stop = Arc::new(AtomicBool::new(false));
+        let accepted = Arc::new(AtomicUsize::new(0));
+        let (s, a) = (stop.clone(), accepted.clone());
+        std::thread::spawn(move || {
+            while !s.load(Ordering::Relaxed) {
+                let Ok((mut client, _)) = listener.accept() else {
+                    std::thread::sleep(Duration::from_millis(5));
+                    continue;
+                };
+                a.fetch_add(1, Ordering::Relaxed);
+                let _ = client.set_nodelay(true);
+                let _ = client.set_nonblocking(false);
+                let udp = UdpSocket::bind("127.0.0.1:0").expect("bind udp");
+                udp.set_read_timeout(Some(Duration::from_millis(50)))
+                    .expect("timeout");
+                let (Ok(mut to_client), Ok(udp_rx)) = (client.try_clone(), udp.try_clone()) else {
+                    continue;
+                };
+                // Boat -> client on its own thread (blocking reads: no polling latency, which
+                // in lockstep would slow this boat's clock).
+                let s2 = s.clone();
+                let back = std::thread::spawn(move || {
+                    let mut buf = [0u8; 65536];
+                    while !s2.load(Ordering::Relaxed) {
+                        let Ok((n, _)) = udp_rx.recv_from(&mut buf) else {
+                            continue;
+                        };
+                        for piece in buf[..n].chunks(7) {
+                            if to_client.write_all(piece).is_err() {
+                                return;
+                            }
+                        }
+                    }
+                });
+                let _ = client.set_read_timeout(Some(Duration::from_millis(50)));
+                let mut pending = Vec::new();
+                let mut buf = [0u8; 65536];
+                while !s.load(Ordering::Relaxed) && !back.is_finished() {
+                    match client.read(&mut buf) {
+                        Ok(0) => break,
+                        Ok(n) => {
+                            pending.extend_from_slice(&buf[..n]);
+                            for f in split_stream(&mut pending) {
+                                let _ = udp.send_to(&f, boat);
+                            }
+                        }
+                        Err(e)
+                            if matches!(
+                                e.kind(),
+                                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                            ) => {}
+                        Err(_) => break,
+                    }
+                }
+                let _ = client.shutdown(std::net::Shutdown::Both);
+                let _ = back.join();
+            }
+        });
+        Self {
+            addr,
+            accepted,
+            stop,
+        }
+    }
+}
+
+impl Drop for TcpForwarder {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+/// Per sender (sysid, compid): frames in a `.tlog` and frames missing by MAVLink sequence
+/// number (gaps between consecutive frames of that sender).
+///
+/// # Panics
+/// If the file cannot be read.
+#[must_use]
+pub fn tlog_seq_gaps(path: &Path) -> std::collections::BTreeMap<(u8, u8), (usize, usize)> {
+    let d = std::fs::read(path).expect("read tlog");
+    let mut out = std::collections::BTreeMap::new();
+    let mut last: std::collections::HashMap<(u8, u8), u8> = std::collections::HashMap::new();
+    let mut i = 0;
+    while i + 8 + 8 <= d.len() {
+        i += 8;
+        let (seq, key, size) = match d[i] {
+            0xfd => (
+                d[i + 4],
+                (d[i + 5], d[i + 6]),
+                12 + usize::from(d[i + 1]) + if d[i + 2] & 1 != 0 { 13 } else { 0 },
+            ),
+            0xfe => (d[i + 2], (d[i + 3], d[i + 4]), 8 + usize::from(d[i + 1])),
+            _ => break,
+        };
+        i += size;
+        let e = out.entry(key).or_insert((0, 0));
+        e.0 += 1;
+        if let Some(l) = last.insert(key, seq) {
+            e.1 += usize::from(seq.wrapping_sub(l).wrapping_sub(1));
+        }
+    }
+    out
+}

@@ -158,9 +158,27 @@ fn failsafe_stale_position_gives_neutral_and_hold_within_1s() {
         manual.is_some(),
         "boat 3 back in MANUAL after the link returned"
     );
-    // Not asserted: staying in formation after the rejoin. In lockstep a held boat's clock
-    // lags the others' (only the bridge's kicks advance it), so it rejoins far behind its slot
-    // and the barrier failsafe holds it again (reported in docs/architecture.md).
+    // In lockstep the others' vehicle time ran on much faster than wall time while boat 3
+    // held: it comes back metres out of its slot (measured at 23:03 UTC: |z1_x| = 2.62 m
+    // against k_b = 0.6 m), outside the barrier set, where the law is undefined. The bridge
+    // must say so and keep it held rather than drive it into the barrier failsafe again.
+    gcs.recv_until(Duration::from_secs(5), |rx| {
+        statustext(rx).is_some_and(|t| t.contains("boat3: cannot rejoin: outside barrier on axis"))
+    })
+    .expect("STATUSTEXT `boat3: cannot rejoin: outside barrier on axis ..`");
+    let hold = gcs.recv_until(Duration::from_secs(3), |rx| {
+        heartbeat_mode(rx, 3) == Some(HOLD)
+    });
+    assert!(hold.is_some(), "boat 3 back in HOLD after `cannot rejoin`");
+    let mut looped = None;
+    gcs.recv_until(Duration::from_secs(3), |rx| {
+        looped = statustext(rx).filter(|t| t.contains("boat3: held: controller"));
+        looped.is_some()
+    });
+    assert_eq!(
+        looped, None,
+        "a boat that cannot rejoin is not driven into the failsafe"
+    );
     // The others carry on (on_boat_lost = continue): boat 1's heartbeat is still MANUAL.
     let hb1 = gcs
         .recv_until(Duration::from_secs(3), |rx| heartbeat_mode(rx, 1).is_some())
@@ -175,6 +193,7 @@ fn failsafe_stale_position_gives_neutral_and_hold_within_1s() {
         !after.is_empty(),
         "neutral overrides sent to boat 3 after the hold"
     );
+    // Neutral until the rejoin attempt; it is checked before any force is sent.
     assert!(
         after.iter().all(|c| *c == [1500, 1500, 1500]),
         "non-neutral after hold: {:?}",

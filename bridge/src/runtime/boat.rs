@@ -24,7 +24,9 @@ use super::output::{self, Profile, RcCal, RcChannel};
 use super::route::LinkId;
 use super::settings::BoatSettings;
 use super::wire::{char_array, char_text, Frame, Msg};
-use crate::control::{ControlOutput, Controller, Neighbour, Reference, ReferencePath, Vec3};
+use crate::control::{
+    ControlError, ControlOutput, Controller, Neighbour, Reference, ReferencePath, Vec3,
+};
 
 /// Where an outgoing message goes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -69,6 +71,9 @@ pub enum HoldReason {
     Controller(String),
     /// The operator or another boat's failsafe; latched until Engage.
     Operator(String),
+    /// Back after a position loss, but outside the barrier set (|z1_l| >= k_b_l): the law is
+    /// undefined there, so the boat is not driven; latched until Engage.
+    CannotRejoin(String),
 }
 
 /// Where a boat is in its life.
@@ -267,6 +272,8 @@ struct Boat {
     pending_since: Option<Instant>,
     last_setpoint_wall: Option<Instant>,
     last_cmd: Option<Msg>,
+    /// Back from a position loss: the next controller is a cold start that must be checked.
+    rejoining: bool,
 }
 
 /// Spawn-ready boat task body.
@@ -327,6 +334,7 @@ async fn boat_loop(
         last_meas_ms: None,
         last_step_ms: None,
         last_hold_cmd: None,
+        rejoining: false,
         pending: None,
         pending_since: None,
         last_setpoint_wall: None,
@@ -791,6 +799,7 @@ impl Boat {
             }
             self.controller = None;
             self.last_step_ms = None;
+            self.rejoining = true;
             self.snap.phase = Phase::Engaged;
             self.last_mode_cmd = None;
             // The boat was told to HOLD and its heartbeats may not have reached us meanwhile:
@@ -904,8 +913,39 @@ impl Boat {
         }
         let t_now_ms = f64::from(t_ms);
         let Some(controller) = self.controller.as_mut() else {
+            if self.rejoining {
+                // A cold start from the pose measured now. The mode handshake took time in
+                // which the others' leader time went on: take it up again at this moment, not
+                // when the positions came back (else the boat rejoins behind its slot).
+                if let Some(t) = self.fastest_other_leader_t() {
+                    self.leader_t_s = self.leader_t_s.max(t);
+                }
+            }
             match Controller::new(self.s.params, self.s.links.clone(), self.s.mu, eta) {
                 Ok(c) => {
+                    if std::mem::take(&mut self.rejoining) {
+                        // The law exists only inside the barrier set: evaluate z1 once (a step
+                        // of dt = 0 integrates nothing) on a copy before driving the boat.
+                        let lt = (self.leader_t_s - self.ctx.start_delay_s).max(0.0);
+                        let reference = self.ctx.leader.sample(lt);
+                        let mut probe = c.clone();
+                        if let Err(ControlError::BarrierBroken { axis, z1, k_b }) =
+                            probe.step(&eta, &neighbours, &reference, 0.0)
+                        {
+                            // STATUSTEXT holds 50 characters: the figures go in a second one.
+                            let name = ["x", "y", "psi"].get(axis).copied().unwrap_or("?");
+                            self.hold(HoldReason::CannotRejoin(format!(
+                                "outside barrier on axis {name}"
+                            )))
+                            .await;
+                            self.statustext(
+                                MavSeverity::MAV_SEVERITY_INFO,
+                                &format!("|z1_{name}| = {:.3} >= k_b = {k_b}", z1.abs()),
+                            )
+                            .await;
+                            return;
+                        }
+                    }
                     self.controller = Some(c);
                     self.last_step_ms = Some(t_now_ms);
                     self.send_neutral_sample().await;
@@ -984,6 +1024,7 @@ impl Boat {
             HoldReason::Stale => "held: position lost".to_owned(),
             HoldReason::Controller(e) => format!("held: controller: {e}"),
             HoldReason::Operator(e) => format!("held: {e}"),
+            HoldReason::CannotRejoin(e) => format!("cannot rejoin: {e}"),
         };
         if self.snap.phase != Phase::Held(reason.clone()) {
             self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, &text)
@@ -1007,6 +1048,9 @@ impl Boat {
                 match self.snap.phase {
                     Phase::Ready | Phase::Held(_) => {
                         self.snap.phase = Phase::Engaged;
+                        // Joining a swarm that already runs is a rejoin: the others' leader
+                        // time, and the barrier check before the first force.
+                        self.rejoining = self.started;
                         self.controller = None;
                         self.last_step_ms = None;
                         self.last_mode_cmd = None;

@@ -1,5 +1,5 @@
-//! The running bridge: link tasks (one per endpoint, each with its own UDP socket and peer
-//! map), the router task (the only writer of sockets and of the `.tlog`), one task per boat
+//! The running bridge: link tasks (one per endpoint: a UDP socket and its peer map, or a
+//! reconnecting TCP / serial stream, [`super::stream`]), the router task (the only writer of sockets and of the `.tlog`), one task per boat
 //! ([`super::boat`]), a CSV writer, and the coordinator (heartbeat, ground-station commands,
 //! NAMED_VALUE_FLOAT, engage/start, Ctrl-C).
 
@@ -22,6 +22,7 @@ use super::boat::{
 };
 use super::route::{FrameKind, LinkId, LinkRole, Route, RouteTable};
 use super::settings::{OnBoatLost, RunSettings};
+use super::stream::{run_serial_link, run_tcp_link};
 use super::tlog::Tlog;
 use super::wire::{char_array, encode, parse_datagram, Endpoint, Frame, Msg};
 
@@ -39,22 +40,18 @@ pub enum BridgeError {
         /// The cause.
         source: std::io::Error,
     },
-    /// The transport is parsed but not implemented.
-    #[error("endpoint {endpoint}: tcp and serial links are not implemented yet (use udpin/udpout, or mavlink-router in front)")]
-    Unsupported {
-        /// The endpoint.
-        endpoint: String,
-    },
     /// The `.tlog` or CSV could not be written.
     #[error("{0}")]
     Log(String),
 }
 
-/// A frame received by a link.
+/// Frames received by a link.
 #[derive(Debug)]
-struct Received {
-    link: LinkId,
-    frames: Vec<Frame>,
+pub(super) struct Received {
+    /// The link.
+    pub(super) link: LinkId,
+    /// Its frames, in order.
+    pub(super) frames: Vec<Frame>,
 }
 
 /// Handle of a running bridge.
@@ -105,23 +102,37 @@ impl RunningBridge {
     }
 }
 
-async fn bind(ep: &Endpoint) -> Result<(UdpSocket, Option<SocketAddr>), BridgeError> {
+/// A link's transport, opened (UDP) or to be connected by its task (TCP, serial).
+enum LinkIo {
+    Udp(UdpSocket, Option<SocketAddr>),
+    Tcp(String),
+    Serial { path: String, baud: u32 },
+}
+
+async fn bind(ep: &Endpoint) -> Result<LinkIo, BridgeError> {
     let err = |source| BridgeError::Bind {
         endpoint: ep.to_string(),
         source,
     };
     match ep {
-        Endpoint::UdpIn(addr) => Ok((UdpSocket::bind(addr).await.map_err(err)?, None)),
+        Endpoint::UdpIn(addr) => Ok(LinkIo::Udp(UdpSocket::bind(addr).await.map_err(err)?, None)),
         Endpoint::UdpOut(addr) => {
             let local: SocketAddr = if addr.is_ipv4() {
                 "0.0.0.0:0".parse().expect("literal")
             } else {
                 "[::]:0".parse().expect("literal")
             };
-            Ok((UdpSocket::bind(local).await.map_err(err)?, Some(*addr)))
+            Ok(LinkIo::Udp(
+                UdpSocket::bind(local).await.map_err(err)?,
+                Some(*addr),
+            ))
         }
-        Endpoint::Tcp(_) | Endpoint::Serial { .. } => Err(BridgeError::Unsupported {
-            endpoint: ep.to_string(),
+        // Connected (and reconnected) by the link task: a boat that is not there yet is just
+        // a boat that has not connected, like a silent UDP peer.
+        Endpoint::Tcp(addr) => Ok(LinkIo::Tcp(addr.clone())),
+        Endpoint::Serial { path, baud } => Ok(LinkIo::Serial {
+            path: path.clone(),
+            baud: *baud,
         }),
     }
 }
@@ -323,24 +334,30 @@ pub async fn start(
     let mut local_addrs = Vec::new();
     let mut sockets = Vec::new();
     for ep in &endpoints {
-        let (sock, target) = bind(ep).await?;
-        local_addrs.push(sock.local_addr().map_err(|source| BridgeError::Bind {
-            endpoint: ep.to_string(),
-            source,
-        })?);
-        sockets.push((sock, target));
+        let io = bind(ep).await?;
+        // Stream links have no local address of their own before they connect.
+        let local = match &io {
+            LinkIo::Udp(sock, _) => sock.local_addr().map_err(|source| BridgeError::Bind {
+                endpoint: ep.to_string(),
+                source,
+            })?,
+            LinkIo::Tcp(_) | LinkIo::Serial { .. } => SocketAddr::from(([0, 0, 0, 0], 0)),
+        };
+        local_addrs.push(local);
+        sockets.push(io);
     }
     let mut link_tasks = Vec::new();
-    for (id, (sock, target)) in sockets.into_iter().enumerate() {
+    for (id, io) in sockets.into_iter().enumerate() {
         let (tx, rx) = mpsc::channel(4096);
         link_txs.push(tx);
-        link_tasks.push(AbortOnDrop(tokio::spawn(run_link(
-            id,
-            sock,
-            target,
-            rx_tx.clone(),
-            rx,
-        ))));
+        let to_router = rx_tx.clone();
+        link_tasks.push(AbortOnDrop(match io {
+            LinkIo::Udp(sock, target) => tokio::spawn(run_link(id, sock, target, to_router, rx)),
+            LinkIo::Tcp(addr) => tokio::spawn(run_tcp_link(id, addr, to_router, rx)),
+            LinkIo::Serial { path, baud } => {
+                tokio::spawn(run_serial_link(id, path, baud, to_router, rx))
+            }
+        }));
     }
     drop(rx_tx);
 
@@ -705,7 +722,7 @@ impl Coordinator {
                     if self.engaged && !self.started && snaps.iter().all(|s| s.driving_ready) {
                         self.start().await;
                     }
-                    let held = snaps.iter().position(|s| matches!(s.phase, Phase::Held(HoldReason::Stale | HoldReason::Controller(_))));
+                    let held = snaps.iter().position(|s| matches!(s.phase, Phase::Held(HoldReason::Stale | HoldReason::Controller(_) | HoldReason::CannotRejoin(_))));
                     if let Some(h) = held {
                         if self.s.on_boat_lost == OnBoatLost::Stop && !self.stop_held {
                             self.stop_held = true;

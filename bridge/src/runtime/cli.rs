@@ -150,12 +150,7 @@ pub fn settings_from_config(cfg: &Config) -> Result<RunSettings, SettingsError> 
     let mut gcs = Vec::new();
     for (k, g) in br.gcs.iter().enumerate() {
         match Endpoint::parse(g) {
-            Ok(Endpoint::UdpIn(a)) => gcs.push(Endpoint::UdpIn(a)),
-            Ok(Endpoint::UdpOut(a)) => gcs.push(Endpoint::UdpOut(a)),
-            Ok(_) => bad(
-                format!("bridge.gcs[{k}]"),
-                format!("\"{g}\": only udpin/udpout are implemented"),
-            ),
+            Ok(ep) => gcs.push(ep),
             Err(e) => bad(format!("bridge.gcs[{k}]"), e.to_string()),
         }
     }
@@ -186,11 +181,7 @@ pub fn settings_from_config(cfg: &Config) -> Result<RunSettings, SettingsError> 
         };
         let endpoint = match &b.endpoint {
             Some(e) => match Endpoint::parse(e) {
-                Ok(ep @ (Endpoint::UdpIn(_) | Endpoint::UdpOut(_))) => Some(ep),
-                Ok(_) => {
-                    bad(key("endpoint"), format!("\"{e}\": tcp and serial are not implemented yet; use udpin/udpout (e.g. via mavlink-router)"));
-                    None
-                }
+                Ok(ep) => Some(ep),
                 Err(err) => {
                     bad(key("endpoint"), err.to_string());
                     None
@@ -314,4 +305,45 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
 pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     init_tracing(args.verbose);
     super::demo::run_demo(&args)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::runtime::wire::Endpoint;
+
+    /// tcp and serial endpoints, for boats and ground stations, reach the run settings.
+    #[test]
+    fn tcp_and_serial_endpoints_are_run_settings() {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/sim-swarm.toml");
+        let text = std::fs::read_to_string(path).expect("config/sim-swarm.toml");
+        let text = text
+            .replacen(
+                "endpoint = \"udpout:127.0.0.1:14560\"",
+                "endpoint = \"tcp:127.0.0.1:5760\"",
+                1,
+            )
+            .replacen(
+                "endpoint = \"udpout:127.0.0.1:14561\"",
+                "endpoint = \"serial:/dev/ttyUSB0:57600\"",
+                1,
+            )
+            .replacen(
+                "gcs = [\"udpin:127.0.0.1:14550\"]",
+                "gcs = [\"udpin:127.0.0.1:14550\", \"tcp:127.0.0.1:5761\"]",
+                1,
+            );
+        let cfg = Config::from_toml_str(&text, "test").expect("valid config");
+        let s = settings_from_config(&cfg).expect("run settings");
+        assert_eq!(s.boats[0].endpoint, Endpoint::Tcp("127.0.0.1:5760".into()));
+        assert_eq!(
+            s.boats[1].endpoint,
+            Endpoint::Serial {
+                path: "/dev/ttyUSB0".into(),
+                baud: 57600
+            }
+        );
+        assert_eq!(s.gcs[1], Endpoint::Tcp("127.0.0.1:5761".into()));
+    }
 }

@@ -1,6 +1,7 @@
 //! The MAVLink runtime around the control core: `flotilla run` and `flotilla demo`.
 //!
 //! - [`wire`]: datagram -> frames (rust-mavlink's parser), message -> frame, endpoint strings.
+//! - [`stream`]: TCP and serial links (byte streams, reconnecting).
 //! - [`route`]: the pure routing function between boat links and ground stations.
 //! - [`geo`]: GLOBAL_POSITION_INT / ATTITUDE to the local NED frame (geodesy crate).
 //! - [`output`]: the output profiles (force -> RC_CHANNELS_OVERRIDE / MANUAL_CONTROL, or the
@@ -20,5 +21,6 @@ pub mod geo;
 pub mod output;
 pub mod route;
 pub mod settings;
+pub mod stream;
 pub mod tlog;
 pub mod wire;

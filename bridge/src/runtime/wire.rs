@@ -3,6 +3,10 @@
 //! The decoder is a pure function over one datagram (rust-mavlink's frame parser, which skips
 //! garbage and bad CRCs); every frame keeps its raw bytes so that it can be forwarded to a
 //! ground station unchanged and written to the `.tlog` as received.
+//!
+//! Byte streams (TCP, serial) have no datagram boundaries: [`StreamParser`] keeps the bytes
+//! of a frame split across reads until the frame is whole, then hands exactly that frame to the
+//! same parser; a candidate that fails its CRC costs one byte of resynchronisation.
 
 use std::net::SocketAddr;
 
@@ -68,6 +72,106 @@ pub fn parse_datagram(buf: &[u8]) -> Vec<Frame> {
     frames
 }
 
+/// MAVLink 1 start byte.
+const MAGIC_V1: u8 = 0xfe;
+/// MAVLink 2 start byte.
+const MAGIC_V2: u8 = 0xfd;
+/// MAVLink 2 incompat flag: the frame carries a 13-byte signature.
+const IFLAG_SIGNED: u8 = 0x01;
+
+/// Frames out of a byte stream whose reads split frames anywhere (TCP, serial).
+///
+/// The buffer never holds more than one maximal frame (280 bytes) plus the last read: a
+/// candidate is decided as soon as its length is known and its bytes are in.
+#[derive(Debug, Default)]
+pub struct StreamParser {
+    buf: Vec<u8>,
+}
+
+impl StreamParser {
+    /// An empty parser.
+    #[must_use]
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Bytes held back waiting for the rest of a frame.
+    #[must_use]
+    pub fn pending(&self) -> usize {
+        self.buf.len()
+    }
+
+    /// Append one read's bytes; return every frame completed by them, in order.
+    pub fn push(&mut self, bytes: &[u8]) -> Vec<Frame> {
+        self.buf.extend_from_slice(bytes);
+        let mut frames = Vec::new();
+        let mut start = 0;
+        while let Some(off) = next_magic(&self.buf[start..]) {
+            start += off;
+            match whole_frame(&self.buf[start..]) {
+                Candidate::Frame(f) => {
+                    start += f.bytes.len();
+                    frames.push(*f);
+                }
+                // Not a frame (bad CRC, unknown message): one byte of resynchronisation.
+                Candidate::Invalid => start += 1,
+                Candidate::Incomplete => {
+                    // A garbage start byte can announce up to 280 bytes: rather than wait for
+                    // them, skip it if a whole valid frame already starts later in the buffer.
+                    let later = (start + 1..self.buf.len()).find(|&i| {
+                        matches!(self.buf[i], MAGIC_V1 | MAGIC_V2)
+                            && matches!(whole_frame(&self.buf[i..]), Candidate::Frame(_))
+                    });
+                    match later {
+                        Some(i) => start = i,
+                        None => {
+                            self.buf.drain(..start);
+                            return frames;
+                        }
+                    }
+                }
+            }
+        }
+        self.buf.clear();
+        frames
+    }
+}
+
+/// What starts at a start byte.
+enum Candidate {
+    /// Exactly one valid frame (boxed: the other variants are empty).
+    Frame(Box<Frame>),
+    /// The announced length is not in the buffer yet.
+    Incomplete,
+    /// The announced bytes are there and are not a valid frame.
+    Invalid,
+}
+
+fn next_magic(buf: &[u8]) -> Option<usize> {
+    buf.iter().position(|b| *b == MAGIC_V1 || *b == MAGIC_V2)
+}
+
+/// Decide the candidate frame at the start of `rest` (which begins with a start byte).
+fn whole_frame(rest: &[u8]) -> Candidate {
+    let need = match rest {
+        [MAGIC_V1, len, ..] => 6 + usize::from(*len) + 2,
+        [MAGIC_V2, len, flags, ..] => {
+            let sig = if flags & IFLAG_SIGNED != 0 { 13 } else { 0 };
+            10 + usize::from(*len) + 2 + sig
+        }
+        _ => return Candidate::Incomplete,
+    };
+    if rest.len() < need {
+        return Candidate::Incomplete;
+    }
+    // Accept only exactly one frame spanning the candidate, so that a start byte inside a
+    // corrupt frame can still begin the next real one.
+    match parse_datagram(&rest[..need]).pop() {
+        Some(f) if f.bytes.len() == need => Candidate::Frame(Box::new(f)),
+        _ => Candidate::Invalid,
+    }
+}
+
 /// Serialise a message as a MAVLink 2 frame sent by (sysid, compid) with sequence `seq`.
 #[must_use]
 pub fn encode(sysid: u8, compid: u8, seq: u8, msg: &Msg) -> Vec<u8> {
@@ -90,9 +194,9 @@ pub enum Endpoint {
     UdpIn(SocketAddr),
     /// Send to this address from an ephemeral port; take replies from anywhere.
     UdpOut(SocketAddr),
-    /// TCP client (parsed, not implemented yet by the runtime).
+    /// TCP client to HOST:PORT, reconnecting with back-off.
     Tcp(String),
-    /// Serial port and baud (parsed, not implemented yet by the runtime).
+    /// Serial port and baud (8N1, no flow control).
     Serial { path: String, baud: u32 },
 }
 
@@ -222,6 +326,43 @@ mod tests {
         for n in 0..frame.len() {
             assert!(parse_datagram(&frame[..n]).is_empty(), "prefix {n}");
         }
+    }
+
+    /// Three frames (v2, v1-sized garbage, v2) fed in chunks of every size from 1 to the whole
+    /// stream: the same frames come out whatever the split, and nothing stays pending.
+    #[test]
+    fn stream_parser_is_independent_of_the_read_size() {
+        let mut stream = vec![0x00, 0xfd, 0x13, 0xfe];
+        stream.extend(encode(3, 1, 7, &heartbeat()));
+        // A corrupt frame (bad CRC) between two good ones.
+        let mut bad = encode(4, 1, 8, &heartbeat());
+        let last = bad.len() - 1;
+        bad[last] ^= 0xff;
+        stream.extend(&bad);
+        stream.extend(encode(200, 191, 9, &heartbeat()));
+        let want: Vec<(u8, u8)> = vec![(3, 7), (200, 9)];
+        for chunk in 1..=stream.len() {
+            let mut p = StreamParser::new();
+            let mut got = Vec::new();
+            for c in stream.chunks(chunk) {
+                for f in p.push(c) {
+                    got.push((f.sysid, f.bytes[4]));
+                }
+            }
+            assert_eq!(got, want, "chunk size {chunk}");
+            assert_eq!(p.pending(), 0, "chunk size {chunk}");
+        }
+    }
+
+    #[test]
+    fn stream_parser_holds_a_partial_frame_until_it_is_whole() {
+        let frame = encode(5, 1, 0, &heartbeat());
+        let mut p = StreamParser::new();
+        assert!(p.push(&frame[..frame.len() - 1]).is_empty());
+        assert_eq!(p.pending(), frame.len() - 1);
+        let f = p.push(&frame[frame.len() - 1..]);
+        assert_eq!(f.len(), 1);
+        assert_eq!(f[0].bytes, frame);
     }
 
     #[test]
