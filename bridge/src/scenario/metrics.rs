@@ -330,10 +330,12 @@ impl Trajectory {
     }
 }
 
-fn fmt_opt(v: Option<f64>, scale: f64, unit: &str, digits: usize) -> String {
+/// A figure, or `missing` where the run does not give it ("never" for a settling time,
+/// "n/a" where the data is not there).
+fn fmt_opt(v: Option<f64>, scale: f64, unit: &str, digits: usize, missing: &str) -> String {
     match v {
         Some(v) => format!("{:.*} {unit}", digits, v * scale),
-        None => "never".to_owned(),
+        None => missing.to_owned(),
     }
 }
 
@@ -341,7 +343,13 @@ impl Metrics {
     /// A plain-text table for people; `spec` adds the spec's figures for the paper scenario.
     pub fn summary_table(&self, spec: Option<&SpecFigures>) -> String {
         let vel = |i: usize, scale: f64, unit: &str| {
-            fmt_opt(self.vel_est_rms_after_20s.map(|v| v[i]), scale, unit, 3)
+            fmt_opt(
+                self.vel_est_rms_after_20s.map(|v| v[i]),
+                scale,
+                unit,
+                3,
+                "n/a (no true velocity)",
+            )
         };
         let rows: Vec<(&str, String, Option<&str>)> = vec![
             (
@@ -379,14 +387,14 @@ impl Metrics {
                 "pos. error after 50 s mean / max",
                 format!(
                     "{} / {}",
-                    fmt_opt(self.pos_err_after_50s_mean_m, 1e3, "mm", 2),
-                    fmt_opt(self.pos_err_after_50s_max_m, 1e3, "mm", 2)
+                    fmt_opt(self.pos_err_after_50s_mean_m, 1e3, "mm", 2, "n/a"),
+                    fmt_opt(self.pos_err_after_50s_max_m, 1e3, "mm", 2, "n/a")
                 ),
                 spec.map(|s| s.pos_err),
             ),
             (
                 "settle within 5 cm",
-                fmt_opt(self.settle_time_5cm_s, 1.0, "s", 2),
+                fmt_opt(self.settle_time_5cm_s, 1.0, "s", 2, "never"),
                 spec.map(|s| s.settle),
             ),
             (
@@ -401,7 +409,7 @@ impl Metrics {
             ),
             (
                 "min separation",
-                fmt_opt(self.min_separation_m, 1.0, "m", 3),
+                fmt_opt(self.min_separation_m, 1.0, "m", 3, "n/a"),
                 spec.map(|_| "1.06 m"),
             ),
         ];
