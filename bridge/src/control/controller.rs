@@ -25,7 +25,7 @@
 //! Nothing here allocates after [`Controller::new`].
 
 use super::graph::BoatLinks;
-use super::math::{pose_diff, rotation, saturate, wrap_angle};
+use super::math::{pose_diff, saturate, wrap_angle, Rot};
 use super::params::{ControllerParams, Law, MAX_NODES};
 use super::rbf::{HVec, PoseHistory, RbfLayer};
 use super::reference::Reference;
@@ -113,17 +113,29 @@ struct State {
 }
 
 impl State {
-    /// `x * 0` is 0 for a finite x and NaN otherwise: one vectorisable sum instead of 42
-    /// branches.
+    /// `x * 0` is 0 for a finite x and NaN otherwise: sums of those instead of 42 branches,
+    /// in independent lanes (a NaN reaches the total whatever the order, so the order is free
+    /// and the adds need not wait for each other).
+    #[inline]
     fn is_finite(&self) -> bool {
-        let f = |v: &Vec3| v.iter().map(|x| x * 0.0).sum::<f64>();
-        let acc = f(&self.eta_hat)
-            + f(&self.nu_hat)
-            + f(&self.nu_r)
-            + f(&self.nu_rd)
-            + f(&self.beta)
-            + self.w.iter().map(|x| x * 0.0).sum::<f64>();
-        acc == 0.0
+        let mut acc = [0.0f64; 3];
+        for v in [
+            &self.eta_hat,
+            &self.nu_hat,
+            &self.nu_r,
+            &self.nu_rd,
+            &self.beta,
+        ] {
+            for l in 0..3 {
+                acc[l] += v[l] * 0.0;
+            }
+        }
+        for col in self.w.column_iter() {
+            for (j, x) in col.iter().enumerate() {
+                acc[j % 3] += x * 0.0;
+            }
+        }
+        acc[0] + acc[1] + acc[2] == 0.0
     }
 }
 
@@ -140,24 +152,24 @@ struct Stage {
 }
 
 impl Stage {
+    /// `self = x + k h`, in place (a `Stage` is 152 bytes: returning one by value costs a
+    /// `memcpy` per RK4 stage).
     #[inline(always)]
-    fn axpy(&self, k: &Stage, h: f64) -> Stage {
-        Stage {
-            eta_hat: self.eta_hat + k.eta_hat * h,
-            nu_hat: self.nu_hat + k.nu_hat * h,
-            q: self.q + k.q * h,
-            a: self.a + k.a * h,
-            nu_r: self.nu_r + k.nu_r * h,
-            nu_rd: self.nu_rd + k.nu_rd * h,
-            beta: self.beta + k.beta * h,
-        }
+    fn set_axpy(&mut self, x: &Stage, k: &Stage, h: f64) {
+        self.eta_hat = x.eta_hat + k.eta_hat * h;
+        self.nu_hat = x.nu_hat + k.nu_hat * h;
+        self.q = x.q + k.q * h;
+        self.a = x.a + k.a * h;
+        self.nu_r = x.nu_r + k.nu_r * h;
+        self.nu_rd = x.nu_rd + k.nu_rd * h;
+        self.beta = x.beta + k.beta * h;
     }
 }
 
 /// Inputs held over one integration interval (constant products precomputed).
 struct Held<'a> {
     eta: &'a Vec3,
-    rot: &'a Mat3,
+    rot: &'a Rot,
     /// `Mbar^-1 tau`.
     minv_tau: Vec3,
     /// `Mbar^-1 (tau - tau_c)`, the ADS input.
@@ -169,7 +181,7 @@ struct Held<'a> {
 /// The boat's own inputs at one instant: pose, its rotation, the reference and the weights.
 struct Ends<'a> {
     eta: &'a Vec3,
-    rot: &'a Mat3,
+    rot: &'a Rot,
     eta_d: &'a Vec3,
     eta_d_dot: &'a Vec3,
     a_i0: f64,
@@ -183,11 +195,18 @@ pub struct Controller {
     links: BoatLinks,
     mu: Vec3,
     mbar_inv: Mat3,
+    /// SOLTD constants `r^2` and `2 r` (r = 1 / iota), computed once.
+    r_sq: f64,
+    two_r: f64,
     layer: RbfLayer,
     history: PoseHistory,
     /// Grid samples pushed into `history` since t = 0.
     grid_index: u64,
-    state: State,
+    /// The internal states, double-buffered: `states[cur]` is the current one; a step
+    /// integrates into the other buffer and flips `cur` only if the result is finite, so the
+    /// roll-back costs nothing (no 264-byte copy per step).
+    states: [State; 2],
+    cur: usize,
     /// Force applied over the interval that ends at the next measurement.
     tau_applied: Vec3,
     /// tau_c of the last step (the ADS input is `tau_applied - tau_c_prev`).
@@ -261,22 +280,26 @@ impl Controller {
         let history = PoseHistory::new(params.rbf.delay_s, params.internal_step_s, &eta0);
         let h_prev = layer.eval(&eta0, &eta0, &eta0, &Vec3::zeros());
         let n_neigh = links.neighbours.len();
+        let r = 1.0 / params.gains.iota_s;
         Ok(Self {
             params,
             links,
             mu,
             mbar_inv,
+            r_sq: r * r,
+            two_r: 2.0 * r,
             layer,
             history,
             grid_index: 0,
-            state: State {
+            states: [State {
                 eta_hat: eta0,
                 nu_hat: Vec3::zeros(),
                 w: WMat::zeros(),
                 nu_r: Vec3::zeros(),
                 nu_rd: Vec3::zeros(),
                 beta: Vec3::zeros(),
-            },
+            }; 2],
+            cur: 0,
             tau_applied: Vec3::zeros(),
             tau_c_prev: Vec3::zeros(),
             h_prev,
@@ -364,7 +387,7 @@ impl Controller {
         // Continuous heading: the RBF input and eta_hat's heading never jump by 2 pi.
         let psi = self.psi_cont + wrap_angle(eta_meas.z - self.psi_cont);
         let eta = Vec3::new(eta_meas.x, eta_meas.y, psi);
-        let rot = rotation(psi);
+        let rot = Rot::new(psi);
 
         // Eq. 45 and Eq. 47 at t_k from the new measurement.
         let ends = Ends {
@@ -376,7 +399,7 @@ impl Controller {
             d_i,
         };
         for (c, n) in self.cur_neigh.iter_mut().zip(neighbours) {
-            *c = (n.eta, rotation(n.eta.z) * n.nu_hat);
+            *c = (n.eta, Rot::new(n.eta.z).apply(&n.nu_hat));
         }
         let (z1, alpha_in_set) = self.kinematic(
             &ends,
@@ -397,15 +420,16 @@ impl Controller {
         }
         let alpha = match (broken, alpha_in_set) {
             (None, Some(a)) => a,
-            _ => self.state.nu_r,
+            _ => self.st().nu_r,
         };
 
-        let saved = self.state;
+        let old = self.cur;
         if dt_s > 0.0 {
-            self.integrate(&ends, &alpha, neighbours, broken.is_some(), dt_s);
+            self.cur ^= 1;
+            self.integrate(&ends, &alpha, neighbours, broken.is_some(), dt_s, old);
         }
-        if !self.state.is_finite() {
-            self.state = saved;
+        if !self.st().is_finite() {
+            self.cur = old;
             return Err(ControlError::NonFinite {
                 what: "internal state",
             });
@@ -421,9 +445,11 @@ impl Controller {
         if let Some(axis) = broken {
             // The law is undefined outside the barrier set: hold the differentiator and the ADS,
             // keep the observer, and assume the caller applies nothing.
-            self.state.nu_r = saved.nu_r;
-            self.state.nu_rd = saved.nu_rd;
-            self.state.beta = saved.beta;
+            let saved = self.states[old];
+            let st = &mut self.states[self.cur];
+            st.nu_r = saved.nu_r;
+            st.nu_rd = saved.nu_rd;
+            st.beta = saved.beta;
             let (d1, d2) = self.history.delayed();
             self.h_prev = self.layer.eval(&eta, d1, d2, &self.tau_applied);
             self.tau_applied = Vec3::zeros();
@@ -442,7 +468,7 @@ impl Controller {
         } else {
             HVec::zeros()
         };
-        let s = &self.state;
+        let s = &self.states[self.cur];
         let f_hat = s.w.tr_mul(&h);
         let tau_c = match self.params.law {
             // Eq. 49 and Eq. 51.
@@ -458,7 +484,7 @@ impl Controller {
                 // mean rate is exact for a ramp and reproduces the spec's continuous figures.
                 // At the first call the filter has not moved yet.
                 let nu_r_dot = if dt_s > 0.0 {
-                    (s.nu_r - saved.nu_r) / dt_s
+                    (s.nu_r - self.states[old].nu_r) / dt_s
                 } else {
                     Vec3::zeros()
                 };
@@ -497,7 +523,7 @@ impl Controller {
     #[inline]
     fn proposed_tau_c(&self, f_hat: &Vec3) -> Vec3 {
         let g = &self.params.gains;
-        let s = &self.state;
+        let s = self.st();
         let z2 = s.nu_hat - s.nu_r - s.beta;
         -g.k2.component_mul(&z2)
             + f_hat
@@ -530,8 +556,9 @@ impl Controller {
         let a_id = at.d_i + at.a_i0;
         let kappa = 2.0 * a_id + 0.5 * at.d_i;
         let z3 = barrier_z3(&z1, &g.k_b);
-        let alpha =
-            at.rot.transpose() * ((-g.k1.component_mul(&z1) - z3 * kappa + neigh_vel) / a_id);
+        let alpha = at
+            .rot
+            .apply_t(&((-g.k1.component_mul(&z1) - z3 * kappa + neigh_vel) / a_id));
         (z1, Some(alpha))
     }
 
@@ -551,9 +578,10 @@ impl Controller {
         neighbours: &[Neighbour],
         broken: bool,
         dt_s: f64,
+        old: usize,
     ) {
         let step = self.params.internal_step_s;
-        let n_sub = (dt_s / step - 1e-9).ceil().max(1.0) as u64;
+        let n_sub = ceil_at_least_one(dt_s / step - 1e-9);
         let hs = dt_s / n_sub as f64;
         let tau = self.tau_applied;
         let minv_tau = self.mbar_inv * tau;
@@ -569,6 +597,9 @@ impl Controller {
         let mut h = self.h_prev;
         let mut minv_ads = self.mbar_inv * (tau - self.tau_c_prev);
         for k in 0..n_sub {
+            // The first sub-step starts from the current states, the others from the buffer
+            // being integrated (`self.cur`, already flipped by the caller).
+            let from = if k == 0 { old } else { self.cur };
             if k > 0 {
                 let eta_s = pose_at(k as f64 / n_sub as f64);
                 if self.params.network {
@@ -576,7 +607,7 @@ impl Controller {
                     h = self.layer.eval(&eta_s, d1, d2, &tau);
                 }
                 if self.params.law == Law::Proposed {
-                    let f_hat = self.state.w.tr_mul(&h);
+                    let f_hat = self.st().w.tr_mul(&h);
                     minv_ads = self.mbar_inv * (tau - self.proposed_tau_c(&f_hat));
                 }
             }
@@ -588,7 +619,7 @@ impl Controller {
             } else {
                 let s = (k + 1) as f64 / n_sub as f64;
                 eta_e = pose_at(s);
-                rot_e = rotation(eta_e.z);
+                rot_e = Rot::new(eta_e.z);
                 alpha_e = if broken {
                     *alpha_end
                 } else {
@@ -618,7 +649,9 @@ impl Controller {
                         });
                     // Between two poses inside the barrier set the interpolated error is
                     // inside too (z1 is affine in the poses); hold nu_r if rounding says not.
-                    self.kinematic(&at, neigh).1.unwrap_or(self.state.nu_r)
+                    self.kinematic(&at, neigh)
+                        .1
+                        .unwrap_or(self.states[from].nu_r)
                 };
             }
             let held = Held {
@@ -629,7 +662,7 @@ impl Controller {
                 alpha: &alpha_e,
                 h: &h,
             };
-            self.rk4(&held, hs);
+            self.rk4(&held, hs, from);
             self.time_s += hs;
             self.advance_history(&eta_e);
         }
@@ -638,7 +671,8 @@ impl Controller {
     /// Push the held pose for every grid point passed (the grid is `internal_step_s` from 0).
     fn advance_history(&mut self, eta: &Vec3) {
         let step = self.params.internal_step_s;
-        let target = ((self.time_s / step) + 1e-6).floor() as u64;
+        // time_s >= 0: the cast truncates, which is floor here (and avoids a libm call).
+        let target = ((self.time_s / step) + 1e-6) as u64;
         if target <= self.grid_index {
             return;
         }
@@ -657,8 +691,9 @@ impl Controller {
     /// `W(t) = a(t) W0 + h q(t)^T` with `a_dot = -k_w a`, `q_dot = gamma p - k_w q` (a(0) = 1,
     /// q(0) = 0) and `W^T h = a W0^T h + |h|^2 q`: RK4 on (a, q) is RK4 on W exactly, at the cost
     /// of four scalars instead of 9 x 3 per stage.
-    fn rk4(&mut self, held: &Held<'_>, hs: f64) {
-        let st = &self.state;
+    fn rk4(&mut self, held: &Held<'_>, hs: f64, from: usize) {
+        let to = self.cur;
+        let st = &self.states[from];
         let c0 = st.w.tr_mul(held.h);
         let hh = held.h.norm_squared();
         let s0 = Stage {
@@ -670,15 +705,21 @@ impl Controller {
             nu_rd: st.nu_rd,
             beta: st.beta,
         };
-        let k1 = self.deriv(&s0, held, &c0, hh);
-        let k2 = self.deriv(&s0.axpy(&k1, hs / 2.0), held, &c0, hh);
-        let k3 = self.deriv(&s0.axpy(&k2, hs / 2.0), held, &c0, hh);
-        let k4 = self.deriv(&s0.axpy(&k3, hs), held, &c0, hh);
+        // Stages written in place (no 152-byte moves).
+        let (mut k1, mut k2, mut k3, mut k4, mut x) = (s0, s0, s0, s0, s0);
+        self.deriv(&s0, held, &c0, hh, &mut k1);
+        x.set_axpy(&s0, &k1, hs / 2.0);
+        self.deriv(&x, held, &c0, hh, &mut k2);
+        x.set_axpy(&s0, &k2, hs / 2.0);
+        self.deriv(&x, held, &c0, hh, &mut k3);
+        x.set_axpy(&s0, &k3, hs);
+        self.deriv(&x, held, &c0, hh, &mut k4);
         let sixth = hs / 6.0;
         let comb = |x0: &Vec3, a: &Vec3, b: &Vec3, c: &Vec3, d: &Vec3| {
             x0 + (a + (b + c) * 2.0 + d) * sixth
         };
-        let st = &mut self.state;
+        let network = self.params.network;
+        let st = &mut self.states[to];
         st.eta_hat = comb(
             &s0.eta_hat,
             &k1.eta_hat,
@@ -690,53 +731,61 @@ impl Controller {
         st.nu_r = comb(&s0.nu_r, &k1.nu_r, &k2.nu_r, &k3.nu_r, &k4.nu_r);
         st.nu_rd = comb(&s0.nu_rd, &k1.nu_rd, &k2.nu_rd, &k3.nu_rd, &k4.nu_rd);
         st.beta = comb(&s0.beta, &k1.beta, &k2.beta, &k3.beta, &k4.beta);
-        if self.params.network {
+        if network {
             let q = comb(&s0.q, &k1.q, &k2.q, &k3.q, &k4.q);
             let a = 1.0 + (k1.a + (k2.a + k3.a) * 2.0 + k4.a) * sixth;
-            st.w = st.w * a + held.h * q.transpose();
+            // W a + h q^T entry by entry (same products and sums as the matrix expression,
+            // without two 27-entry temporaries), from the `from` buffer into the `to` one.
+            if from == to {
+                w_update(&mut st.w, None, held.h, &q, a);
+            } else {
+                let [b0, b1] = &mut self.states;
+                let (src, dst) = if to == 1 { (&*b0, b1) } else { (&*b1, b0) };
+                w_update(&mut dst.w, Some(&src.w), held.h, &q, a);
+            }
+        } else if from != to {
+            // Network off: W stays as it is (zero).
+            self.states[to].w = self.states[from].w;
         }
     }
 
     /// Right-hand side of Eqs. 22-24 (observer and weights, in the (a, q) form of
-    /// [`Controller::rk4`]), 48 (SOLTD) or the NADSC filter, and 44 (ADS), inputs held.
+    /// [`Controller::rk4`]), 48 (SOLTD) or the NADSC filter, and 44 (ADS), inputs held;
+    /// written into `out`.
     #[inline(always)]
-    fn deriv(&self, s: &Stage, held: &Held<'_>, c0: &Vec3, hh: f64) -> Stage {
+    fn deriv(&self, s: &Stage, held: &Held<'_>, c0: &Vec3, hh: f64, out: &mut Stage) {
         let g = &self.params.gains;
         let mut eta_tilde = s.eta_hat - held.eta;
         eta_tilde.z = wrap_angle(eta_tilde.z);
-        let p = held.rot.transpose() * eta_tilde;
+        let p = held.rot.apply_t(&eta_tilde);
         let f_hat = c0 * s.a + s.q * hh;
-        let eta_hat_dot = held.rot * s.nu_hat - g.k_o1.component_mul(&eta_tilde);
-        let nu_hat_dot = held.minv_tau - self.mbar_inv * (f_hat + g.k_o2.component_mul(&p));
-        let (q_dot, a_dot) = if self.params.network {
-            (p * g.gamma - s.q * g.k_w, -g.k_w * s.a)
+        out.eta_hat = held.rot.apply(&s.nu_hat) - g.k_o1.component_mul(&eta_tilde);
+        out.nu_hat = held.minv_tau - self.mbar_inv * (f_hat + g.k_o2.component_mul(&p));
+        if self.params.network {
+            out.q = p * g.gamma - s.q * g.k_w;
+            out.a = -g.k_w * s.a;
         } else {
-            (Vec3::zeros(), 0.0)
-        };
-        let (nu_r_dot, nu_rd_dot, beta_dot) = match self.params.law {
-            Law::Proposed => {
-                let r = 1.0 / g.iota_s;
-                (
-                    s.nu_rd,
-                    -(s.nu_r - held.alpha) * (r * r) - s.nu_rd * (2.0 * r),
-                    -g.l1.component_mul(&s.beta) + held.minv_ads,
-                )
-            }
-            Law::Nadsc => (
-                (held.alpha - s.nu_r) / g.iota_s,
-                Vec3::zeros(),
-                Vec3::zeros(),
-            ),
-        };
-        Stage {
-            eta_hat: eta_hat_dot,
-            nu_hat: nu_hat_dot,
-            q: q_dot,
-            a: a_dot,
-            nu_r: nu_r_dot,
-            nu_rd: nu_rd_dot,
-            beta: beta_dot,
+            out.q = Vec3::zeros();
+            out.a = 0.0;
         }
+        match self.params.law {
+            Law::Proposed => {
+                out.nu_r = s.nu_rd;
+                out.nu_rd = -(s.nu_r - held.alpha) * self.r_sq - s.nu_rd * self.two_r;
+                out.beta = -g.l1.component_mul(&s.beta) + held.minv_ads;
+            }
+            Law::Nadsc => {
+                out.nu_r = (held.alpha - s.nu_r) / g.iota_s;
+                out.nu_rd = Vec3::zeros();
+                out.beta = Vec3::zeros();
+            }
+        }
+    }
+
+    /// The current internal states.
+    #[inline(always)]
+    fn st(&self) -> &State {
+        &self.states[self.cur]
     }
 
     /// Tell the controller what force was really applied over the interval up to the next
@@ -748,17 +797,17 @@ impl Controller {
 
     /// Observer velocity estimate nu_hat [m/s, m/s, rad/s] (body frame).
     pub fn nu_hat(&self) -> Vec3 {
-        self.state.nu_hat
+        self.st().nu_hat
     }
 
     /// Observer pose estimate eta_hat [m, m, rad] (heading continuous).
     pub fn eta_hat(&self) -> Vec3 {
-        self.state.eta_hat
+        self.st().eta_hat
     }
 
     /// Network estimate of the lumped force at the last step, W_hat^T h [N, N, N m].
     pub fn f_hat(&self) -> Vec3 {
-        self.state.w.tr_mul(&self.h_prev)
+        self.st().w.tr_mul(&self.h_prev)
     }
 
     /// Offset mu [m, m, rad].
@@ -788,17 +837,17 @@ impl Controller {
 
     /// Differentiator output nu_r (SOLTD, Eq. 48, or the NADSC filter) [m/s, m/s, rad/s].
     pub fn nu_r(&self) -> Vec3 {
-        self.state.nu_r
+        self.st().nu_r
     }
 
     /// Differentiator derivative estimate nu_rd (SOLTD; 0 under NADSC).
     pub fn nu_rd(&self) -> Vec3 {
-        self.state.nu_rd
+        self.st().nu_rd
     }
 
     /// ADS state beta (Eq. 44) [m/s, m/s, rad/s]; 0 under NADSC.
     pub fn beta(&self) -> Vec3 {
-        self.state.beta
+        self.st().beta
     }
 }
 
@@ -807,6 +856,37 @@ impl Controller {
 #[inline]
 pub fn barrier_z3(z1: &Vec3, k_b: &Vec3) -> Vec3 {
     Vec3::from_fn(|l, _| z1[l] / (k_b[l] * k_b[l] - z1[l] * z1[l]))
+}
+
+/// `dst = src a + h q^T` (`src` = `dst` if `None`).
+#[inline(always)]
+fn w_update(dst: &mut WMat, src: Option<&WMat>, h: &HVec, q: &Vec3, a: f64) {
+    for l in 0..3 {
+        let ql = q[l];
+        for j in 0..MAX_NODES {
+            let w0 = match src {
+                Some(s) => s[(j, l)],
+                None => dst[(j, l)],
+            };
+            dst[(j, l)] = w0 * a + h[j] * ql;
+        }
+    }
+}
+
+/// `x.ceil().max(1.0) as u64` for `x <= 1e6` (dt <= 10 s, step >= 1e-5 s) without the libm
+/// `ceil` call: the cast truncates, exactly, below 2^53.
+#[inline(always)]
+fn ceil_at_least_one(x: f64) -> u64 {
+    // NaN gives 1 too, as `max(1.0)` does.
+    if x.is_nan() || x <= 1.0 {
+        return 1;
+    }
+    let t = x as u64;
+    if (t as f64) < x {
+        t + 1
+    } else {
+        t
+    }
 }
 
 #[inline]
@@ -828,6 +908,58 @@ mod tests {
             leader_weight: 1.0,
             neighbours: vec![],
         }
+    }
+
+    #[test]
+    fn ceil_at_least_one_is_ceil_then_max_one() {
+        for k in -100..3000 {
+            let x = 0.37 * f64::from(k) - 1e-9;
+            assert_eq!(ceil_at_least_one(x), x.ceil().max(1.0) as u64, "{x}");
+        }
+        for x in [1.0, 2.0, 20.0 - 1e-9, 20.0, 1e6, f64::NAN] {
+            assert_eq!(ceil_at_least_one(x), x.ceil().max(1.0) as u64, "{x}");
+        }
+    }
+
+    #[test]
+    fn overflow_rolls_the_states_back_and_the_next_step_works() {
+        let p = ControllerParams::paper(mbar());
+        let eta = Vec3::new(0.1, 0.0, 0.0);
+        let mut c = Controller::new(p, leader_only(), Vec3::zeros(), eta).unwrap();
+        let r = Reference::default();
+        for _ in 0..5 {
+            c.step(&eta, &[], &r, 0.001).unwrap();
+        }
+        // A finite but enormous applied force drives the observer until its RK4 overflows; the
+        // failing step must leave every state as it was (at 1 ms and at 20 ms sub-steps).
+        let snap = |c: &Controller| (c.nu_hat(), c.eta_hat(), c.nu_r(), c.nu_rd(), c.beta());
+        let mut before = snap(&c);
+        for dt in [0.001, 0.02] {
+            let mut failed = false;
+            for _ in 0..10_000 {
+                before = snap(&c);
+                c.set_applied(Vec3::new(f64::MAX, 0.0, 0.0));
+                match c.step(&eta, &[], &r, dt) {
+                    Ok(_) => {}
+                    Err(e) => {
+                        assert_eq!(
+                            e,
+                            ControlError::NonFinite {
+                                what: "internal state"
+                            }
+                        );
+                        failed = true;
+                        break;
+                    }
+                }
+            }
+            assert!(failed, "dt {dt}: no overflow");
+            assert_eq!(snap(&c), before, "dt {dt}");
+        }
+        c.set_applied(Vec3::zeros());
+        let out = c.step(&eta, &[], &r, 0.001).unwrap();
+        assert!(out.nu_hat.iter().all(|x| x.is_finite()));
+        assert_ne!(c.eta_hat(), before.1);
     }
 
     #[test]

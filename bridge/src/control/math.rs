@@ -14,14 +14,61 @@ pub fn rotation(heading_rad: f64) -> Mat3 {
     Mat3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
 }
 
+/// `R(psi)` kept as its cosine and sine: `R v` and `R^T v` in four products instead of the nine
+/// of a 3 x 3 matrix (same sums in the same order as the matrix product, so the same result
+/// but for the sign of an exact zero). One `sin_cos` per heading, shared by every product.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Rot {
+    /// cos(psi).
+    pub c: f64,
+    /// sin(psi).
+    pub s: f64,
+}
+
+impl Rot {
+    /// The rotation of heading `heading_rad`.
+    #[inline]
+    pub fn new(heading_rad: f64) -> Self {
+        let (s, c) = heading_rad.sin_cos();
+        Self { c, s }
+    }
+
+    /// `R(psi) v` (body to earth).
+    #[inline(always)]
+    pub fn apply(&self, v: &Vec3) -> Vec3 {
+        Vec3::new(
+            self.c * v.x - self.s * v.y,
+            self.s * v.x + self.c * v.y,
+            v.z,
+        )
+    }
+
+    /// `R(psi)^T v` (earth to body).
+    #[inline(always)]
+    pub fn apply_t(&self, v: &Vec3) -> Vec3 {
+        Vec3::new(
+            self.c * v.x + self.s * v.y,
+            -self.s * v.x + self.c * v.y,
+            v.z,
+        )
+    }
+}
+
 /// Wrap an angle (rad) to (-pi, pi]. Non-finite input comes back unchanged (NaN stays NaN,
 /// so a caller's finiteness check still sees it).
-#[inline]
+#[inline(always)]
 pub fn wrap_angle(angle_rad: f64) -> f64 {
-    if !angle_rad.is_finite() {
+    // The common case (already wrapped) inline; NaN fails the test and goes to the slow path.
+    if angle_rad > -PI && angle_rad <= PI {
         return angle_rad;
     }
-    if angle_rad > -PI && angle_rad <= PI {
+    wrap_angle_slow(angle_rad)
+}
+
+#[cold]
+#[inline(never)]
+fn wrap_angle_slow(angle_rad: f64) -> f64 {
+    if !angle_rad.is_finite() {
         return angle_rad;
     }
     let w = (angle_rad + PI).rem_euclid(TAU) - PI;
@@ -70,6 +117,17 @@ mod tests {
         assert_eq!(r30[(2, 2)], 1.0);
         // orthogonal: R^T R = I
         assert!((r30.transpose() * r30 - Mat3::identity()).norm() < 1e-15);
+    }
+
+    #[test]
+    fn rot_equals_the_matrix_products() {
+        for k in -20..20 {
+            let psi = 0.41 * f64::from(k);
+            let (m, r) = (rotation(psi), Rot::new(psi));
+            let v = Vec3::new(0.3 * f64::from(k), -1.7, 0.25);
+            assert_eq!(r.apply(&v), m * v);
+            assert_eq!(r.apply_t(&v), m.transpose() * v);
+        }
     }
 
     #[test]

@@ -28,6 +28,10 @@ pub struct RbfLayer {
     inv_tau_scale: Vec3,
     inv_width_sq: f64,
     normalised: bool,
+    /// Centre spacing s_(j+1) - s_j (0 for one node).
+    delta: f64,
+    /// `exp(-24 delta^2 / d^2)`, the constant factor between consecutive node ratios.
+    kappa: f64,
 }
 
 impl RbfLayer {
@@ -44,13 +48,21 @@ impl RbfLayer {
                     + (params.centre_max - params.centre_min) * j as f64 / (nodes - 1) as f64
             };
         }
+        let inv_width_sq = 1.0 / (params.width * params.width);
+        let delta = if nodes > 1 {
+            centres[1] - centres[0]
+        } else {
+            0.0
+        };
         Self {
             nodes,
             centres,
             inv_eta_scale: params.eta_scale.map(|s| 1.0 / s),
             inv_tau_scale: tau_max.map(|s| 1.0 / s),
-            inv_width_sq: 1.0 / (params.width * params.width),
+            inv_width_sq,
             normalised: params.normalised,
+            delta,
+            kappa: (-24.0 * delta * delta * inv_width_sq).exp(),
         }
     }
 
@@ -65,6 +77,7 @@ impl RbfLayer {
     }
 
     /// `h(zeta)` for the poses now, t_d ago and 2 t_d ago, and the previous applied force.
+    #[inline]
     pub fn eval(&self, eta_now: &Vec3, eta_d1: &Vec3, eta_d2: &Vec3, tau_prev: &Vec3) -> HVec {
         let z = [
             eta_now.component_mul(&self.inv_eta_scale),
@@ -76,11 +89,7 @@ impl RbfLayer {
         let sum: f64 = z.iter().map(|v| v.sum()).sum();
         let sum_sq: f64 = z.iter().map(|v| v.norm_squared()).sum();
         let n = self.nodes;
-        let delta = if n > 1 {
-            self.centres[1] - self.centres[0]
-        } else {
-            0.0
-        };
+        let delta = self.delta;
         if delta <= 0.0 {
             return self.eval_direct(sum, sum_sq);
         }
@@ -91,10 +100,8 @@ impl RbfLayer {
         let w = self.inv_width_sq;
         let expo = |s: f64| (sum_sq - 2.0 * s * sum + 12.0 * s * s).max(0.0) * w;
         let vertex = sum / 12.0;
-        let j0 = ((vertex - self.centres[0]) / delta)
-            .round()
-            .clamp(0.0, (n - 1) as f64) as usize;
-        let kappa = (-24.0 * delta * delta * w).exp();
+        let j0 = nearest_index((vertex - self.centres[0]) / delta, n - 1);
+        let kappa = self.kappa;
         let mut h = HVec::zeros();
         h[j0] = if self.normalised {
             1.0
@@ -122,6 +129,24 @@ impl RbfLayer {
             h *= 1.0 / h.sum();
         }
         h
+    }
+}
+
+/// `x.round().clamp(0, max) as usize` without the libm `round` call (round half away from
+/// zero: for 0 < x < max, `x - trunc(x)` is exact). NaN gives 0, as the cast does.
+#[inline(always)]
+fn nearest_index(x: f64, max: usize) -> usize {
+    if x <= 0.0 {
+        0
+    } else if x >= max as f64 {
+        max
+    } else {
+        let t = x as usize;
+        if x - t as f64 >= 0.5 {
+            t + 1
+        } else {
+            t
+        }
     }
 }
 
@@ -214,15 +239,18 @@ impl PoseHistory {
         self.buf.len()
     }
 
-    /// The sample `k` grid steps before the newest.
-    #[inline]
+    /// The sample `k` grid steps before the newest (`k < capacity`: the delays are D and 2 D
+    /// of `2 D + 1`; no integer division).
+    #[inline(always)]
     fn back(&self, k: usize) -> &Vec3 {
         let n = self.buf.len();
-        &self.buf[(self.head + n - k % n) % n]
+        debug_assert!(k < n);
+        let i = self.head + n - k;
+        &self.buf[if i >= n { i - n } else { i }]
     }
 
     /// eta(t - t_d) and eta(t - 2 t_d) relative to the newest sample.
-    #[inline]
+    #[inline(always)]
     pub fn delayed(&self) -> (&Vec3, &Vec3) {
         (
             self.back(self.delay_samples),
@@ -306,6 +334,78 @@ mod tests {
                 proptest::prop_assert!((fast[j] - slow[j]).abs() <= tol.max(1e-13 * slow.amax()),
                     "node {}: {} vs {}", j, fast[j], slow[j]);
             }
+        }
+    }
+
+    #[test]
+    fn nearest_index_is_round_then_clamp() {
+        for k in -40..200 {
+            let x = 0.05 * f64::from(k) - 0.5;
+            for max in [0usize, 1, 3, 8] {
+                let want = x.round().clamp(0.0, max as f64) as usize;
+                assert_eq!(nearest_index(x, max), want, "x = {x}, max = {max}");
+            }
+        }
+        assert_eq!(nearest_index(f64::NAN, 8), 0);
+        assert_eq!(nearest_index(2.5, 8), 3);
+        assert_eq!(nearest_index(f64::INFINITY, 8), 8);
+    }
+
+    /// Eq. 9 written out: the 12 channels of zeta, `|zeta - c_j|^2` channel by channel, one
+    /// `exp` per node, then divided by the sum if normalised. From the parameters, not from the
+    /// layer's precomputed constants.
+    fn straightforward(p: &RbfParams, tau_max: &Vec3, eta: [&Vec3; 3], tau: &Vec3) -> Vec<f64> {
+        let mut zeta = Vec::with_capacity(12);
+        for e in eta {
+            for l in 0..3 {
+                zeta.push(e[l] / p.eta_scale[l]);
+            }
+        }
+        for l in 0..3 {
+            zeta.push(tau[l] / tau_max[l]);
+        }
+        let n = p.nodes;
+        let h: Vec<f64> = (0..n)
+            .map(|j| {
+                let c = p.centre_min + (p.centre_max - p.centre_min) * j as f64 / (n - 1) as f64;
+                let dist_sq: f64 = zeta.iter().map(|z| (z - c) * (z - c)).sum();
+                (-dist_sq / (p.width * p.width)).exp()
+            })
+            .collect();
+        let total: f64 = h.iter().sum();
+        if p.normalised {
+            h.iter().map(|x| x / total).collect()
+        } else {
+            h
+        }
+    }
+
+    proptest::proptest! {
+        /// The optimised layer (two sums, two `exp` calls and a recurrence) equals Eq. 9
+        /// computed node by node to 1e-12 (relative) over the poses and forces a boat sees.
+        #[test]
+        fn optimised_layer_equals_the_straightforward_formula(
+            now in proptest::array::uniform3(-30f64..30.0),
+            d1 in proptest::array::uniform3(-30f64..30.0),
+            d2 in proptest::array::uniform3(-30f64..30.0),
+            psi in proptest::array::uniform3(-2.0 * PI..2.0 * PI),
+            frac in proptest::array::uniform3(-1f64..1.0),
+            normalised in proptest::bool::ANY,
+        ) {
+            let p = RbfParams { normalised, ..RbfParams::default() };
+            let tau_max = Vec3::new(2.0, 2.0, 1.5);
+            let l = RbfLayer::new(&p, &tau_max);
+            let pose = |x: [f64; 3], k: usize| Vec3::new(x[0], x[1], psi[k]);
+            let (a, b, c) = (pose(now, 0), pose(d1, 1), pose(d2, 2));
+            let tau = Vec3::from(frac).component_mul(&tau_max);
+            let fast = l.eval(&a, &b, &c, &tau);
+            let want = straightforward(&p, &tau_max, [&a, &b, &c], &tau);
+            for (j, w) in want.iter().enumerate() {
+                proptest::prop_assert!(*w > 1e-250, "node {}: {} (test range too wide)", j, w);
+                proptest::prop_assert!((fast[j] - w).abs() <= 1e-12 * w,
+                    "node {}: {} vs {}", j, fast[j], w);
+            }
+            proptest::prop_assert!(fast.iter().skip(want.len()).all(|x| *x == 0.0));
         }
     }
 
