@@ -823,8 +823,8 @@ impl Boat {
         self.snap.mode == Some(self.s.profile.mode()) && self.snap.armed
     }
 
-    /// The slowest other driving boat's leader time (lockstep pacing).
-    fn slowest_other_leader_t(&self) -> Option<f64> {
+    /// The leader times of the other boats that are engaged and driving.
+    fn other_leader_times(&self) -> impl Iterator<Item = f64> + '_ {
         self.ctx
             .snapshots
             .iter()
@@ -836,23 +836,16 @@ impl Boat {
                     .then_some(s.leader_t_s)
                     .flatten()
             })
-            .reduce(f64::min)
+    }
+
+    /// The slowest other driving boat's leader time (lockstep pacing).
+    fn slowest_other_leader_t(&self) -> Option<f64> {
+        self.other_leader_times().reduce(f64::min)
     }
 
     /// The most advanced other driving boat's leader time.
     fn fastest_other_leader_t(&self) -> Option<f64> {
-        self.ctx
-            .snapshots
-            .iter()
-            .enumerate()
-            .filter(|(j, _)| *j != self.s.index)
-            .filter_map(|(_, s)| {
-                let s = s.borrow();
-                (s.phase == Phase::Engaged && s.driving_ready)
-                    .then_some(s.leader_t_s)
-                    .flatten()
-            })
-            .reduce(f64::max)
+        self.other_leader_times().reduce(f64::max)
     }
 
     async fn try_control(&mut self) {
