@@ -171,6 +171,19 @@ fn series(traj: &Trajectory, f: impl Fn(usize) -> Option<f64>) -> Vec<(f64, f64)
         .collect()
 }
 
+/// One thin solid line per boat, in the boat's colour, of `value(boat, sample)`.
+fn boat_lines(traj: &Trajectory, value: impl Fn(usize, usize) -> Option<f64>) -> Vec<Line> {
+    (0..traj.len())
+        .map(|i| Line {
+            label: traj.names[i].clone(),
+            colour: colour(i),
+            width: 1,
+            dashed: false,
+            points: series(traj, |k| value(i, k)),
+        })
+        .collect()
+}
+
 fn end_time(traj: &Trajectory) -> f64 {
     traj.time_s.last().copied().unwrap_or(1.0).max(1e-3)
 }
@@ -363,15 +376,7 @@ fn tracking_errors(traj: &Trajectory, root: &Area) -> PlotResult {
     let end = end_time(traj);
     let units = ["e_x (m)", "e_y (m)", "e_psi (rad)"];
     for axis in 0..3 {
-        let lines: Vec<Line> = (0..traj.len())
-            .map(|i| Line {
-                label: traj.names[i].clone(),
-                colour: colour(i),
-                width: 1,
-                dashed: false,
-                points: series(traj, |k| Some(traj.tracking_error(i, k)[axis])),
-            })
-            .collect();
+        let lines = boat_lines(traj, |i, k| Some(traj.tracking_error(i, k)[axis]));
         panel(
             &cells[2 * axis],
             &format!("{} error, whole run", AXES[axis]),
@@ -407,15 +412,7 @@ fn control_inputs(traj: &Trajectory, root: &Area) -> PlotResult {
     let end = end_time(traj);
     let units = ["tau_u (N)", "tau_v (N)", "tau_r (N m)"];
     for axis in 0..3 {
-        let lines: Vec<Line> = (0..traj.len())
-            .map(|i| Line {
-                label: traj.names[i].clone(),
-                colour: colour(i),
-                width: 1,
-                dashed: false,
-                points: series(traj, |k| Some(traj.boats[i][k].tau[axis])),
-            })
-            .collect();
+        let lines = boat_lines(traj, |i, k| Some(traj.boats[i][k].tau[axis]));
         let lim = traj.tau_limit[axis];
         let hl: Vec<f64> = if traj.saturated && lim.is_finite() {
             vec![-lim, lim]
@@ -497,18 +494,10 @@ fn estimates(
             &[],
             axis == 0,
         )?;
-        let errs: Vec<Line> = (0..traj.len())
-            .map(|i| Line {
-                label: traj.names[i].clone(),
-                colour: colour(i),
-                width: 1,
-                dashed: false,
-                points: series(traj, |k| {
-                    let (e, t) = get(&traj.boats[i][k]);
-                    t.map(|t| e[axis] - t[axis])
-                }),
-            })
-            .collect();
+        let errs = boat_lines(traj, |i, k| {
+            let (e, t) = get(&traj.boats[i][k]);
+            t.map(|t| e[axis] - t[axis])
+        });
         let from = 20.0_f64.min(end * 0.5);
         panel(
             &cells[2 * axis + 1],
