@@ -25,7 +25,7 @@
 //! Nothing here allocates after [`Controller::new`].
 
 use super::graph::BoatLinks;
-use super::math::{pose_diff, saturate, wrap_angle, Rot};
+use super::math::{pose_diff, rotation, saturate, wrap_angle, Rot};
 use super::params::{ControllerParams, Law, MAX_NODES};
 use super::rbf::{HVec, PoseHistory, RbfLayer};
 use super::reference::Reference;
@@ -49,6 +49,22 @@ pub struct Neighbour {
     pub mu: Vec3,
     /// a_ij used in Eqs. 45 and 47 (normally the graph's weight, 1).
     pub weight: f64,
+}
+
+impl Neighbour {
+    /// The neighbour as it is predicted `dt_s` later (negative: earlier), holding its body
+    /// velocity estimate: eta_j + R(psi_j + r_j dt / 2) nu_hat_j dt (the midpoint heading makes
+    /// a steady turn exact to second order). Used when its sample is not of the same instant
+    /// as the boat's own (docs/control-law.md, "Neighbours of another instant").
+    #[must_use]
+    pub fn advanced(&self, dt_s: f64) -> Self {
+        let psi_mid = self.eta[2] + 0.5 * self.nu_hat[2] * dt_s;
+        let rate = rotation(psi_mid) * self.nu_hat;
+        Self {
+            eta: self.eta + rate * dt_s,
+            ..*self
+        }
+    }
 }
 
 /// One step's result.
@@ -898,6 +914,31 @@ fn finite(v: &Vec3) -> bool {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    #[test]
+    fn neighbour_advanced_follows_its_velocity() {
+        let n = Neighbour {
+            eta: Vec3::new(1.0, 2.0, std::f64::consts::FRAC_PI_2),
+            nu_hat: Vec3::new(0.5, 0.0, 0.0),
+            mu: Vec3::new(0.3, 0.0, 0.0),
+            weight: 1.0,
+        };
+        // Heading east at 0.5 m/s: 40 ms later it is 2 cm further east, nothing else moves.
+        let a = n.advanced(0.04);
+        assert!((a.eta - Vec3::new(1.0, 2.02, std::f64::consts::FRAC_PI_2)).norm() < 1e-12);
+        assert_eq!((a.nu_hat, a.mu, a.weight), (n.nu_hat, n.mu, n.weight));
+        // Back and forth is the identity; a steady turn keeps its radius to second order.
+        assert!((a.advanced(-0.04).eta - n.eta).norm() < 1e-12);
+        let turn = Neighbour {
+            nu_hat: Vec3::new(1.0, 0.0, 1.0),
+            eta: Vec3::zeros(),
+            ..n
+        };
+        // Unit radius circle about (0, 1): after 0.1 s the chord is off the arc by < 1e-3 dt.
+        let p = turn.advanced(0.1).eta;
+        let exact = Vec3::new(0.1f64.sin(), 1.0 - 0.1f64.cos(), 0.1);
+        assert!((p - exact).norm() < 1e-4, "{p} vs {exact}");
+    }
 
     fn mbar() -> Mat3 {
         Mat3::new(25.8, 0.0, 0.0, 0.0, 33.8, 1.0948, 0.0, 1.0948, 2.76)
