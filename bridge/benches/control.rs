@@ -5,52 +5,36 @@
 //! `cargo bench -p flotilla --bench control`
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use flotilla::control::{
-    BoatLinks, BoatSpec, Controller, ControllerParams, Graph, Neighbour, ReferencePath, Swarm,
-    SwarmParams, Vec3,
-};
+use flotilla::config::Config;
+use flotilla::control::{Controller, Neighbour, ReferencePath, Vec3};
+use flotilla::scenario::{self, RunOptions};
 use flotilla_sim::physics::{Vessel, VesselParams, VesselState};
 use std::f64::consts::PI;
 use std::hint::black_box;
 
-const MU: [[f64; 3]; 6] = [
-    [1.2, 0.0, 0.0],
-    [0.6, 1.2, 0.0],
-    [-0.6, 1.2, 0.0],
-    [-1.2, 0.0, 0.0],
-    [-0.6, -1.2, 0.0],
-    [0.6, -1.2, 0.0],
-];
-const P0: [[f64; 2]; 6] = [
-    [1.4, 0.2],
-    [0.7, 1.0],
-    [-0.7, 1.0],
-    [-1.3, -0.2],
-    [-0.5, -1.5],
-    [0.7, -1.5],
-];
-
 fn one_step(c: &mut Criterion) {
-    // Boat 6 of the paper: hears boats 5 and 1 (two neighbours).
-    let params = ControllerParams::paper(VesselParams::paper().mass_matrix());
-    let links = BoatLinks {
-        leader_weight: 0.0,
-        neighbours: vec![(4, 1.0), (0, 1.0)],
-    };
-    let mu = Vec3::from(MU[5]);
+    // Boat 6 of the paper (config/paper.toml): hears boats 5 and 1 (two neighbours).
+    let cfg = Config::paper();
+    let mu_of = |i: usize| cfg.boats[i].offset;
     let eta = Vec3::new(0.62, -1.19, 0.01);
-    let mut ctrl = Controller::new(params, links, mu, eta).expect("controller");
+    let mut ctrl = Controller::new(
+        cfg.controller_params(5),
+        cfg.graph.links(5).clone(),
+        mu_of(5),
+        eta,
+    )
+    .expect("controller");
     let nb = [
         Neighbour {
             eta: Vec3::new(-0.6, -1.2, 0.0),
             nu_hat: Vec3::zeros(),
-            mu: Vec3::from(MU[4]),
+            mu: mu_of(4),
             weight: 1.0,
         },
         Neighbour {
             eta: Vec3::new(1.2, 0.0, 0.0),
             nu_hat: Vec3::zeros(),
-            mu: Vec3::from(MU[0]),
+            mu: mu_of(0),
             weight: 1.0,
         },
     ];
@@ -97,59 +81,20 @@ fn vessel_step(c: &mut Criterion) {
     });
 }
 
-fn run_paper_scenario() -> f64 {
-    let vp = VesselParams::paper();
-    let params = ControllerParams::paper(vp.mass_matrix());
-    let boats = MU
-        .iter()
-        .map(|m| BoatSpec {
-            params,
-            mu: Vec3::from(*m),
-        })
-        .collect();
-    let swarm = Swarm::new(SwarmParams {
-        graph: Graph::paper(),
-        boats,
-    })
-    .expect("swarm");
-    let mut vessels: Vec<Vessel> = P0
-        .iter()
-        .map(|p| {
-            Vessel::new(
-                vp,
-                VesselState {
-                    eta: Vec3::new(p[0], p[1], PI / 20.0),
-                    nu: Vec3::zeros(),
-                },
-            )
-        })
-        .collect();
-    let mut etas: Vec<Vec3> = vessels.iter().map(|v| v.state().eta).collect();
-    let mut running = swarm.start(&etas).expect("start");
-    let path = ReferencePath::Paper;
-    let dt = 0.001;
-    let mut worst: f64 = 0.0;
-    for k in 0..=400_000usize {
-        let t = k as f64 * dt;
-        for (e, v) in etas.iter_mut().zip(&vessels) {
-            *e = v.state().eta;
-        }
-        let outs = running
-            .step(&etas, &path.sample(t), if k == 0 { 0.0 } else { dt })
-            .expect("in the barrier set");
-        for (v, o) in vessels.iter_mut().zip(outs) {
-            worst = worst.max(o.blf_ratio);
-            v.step(&o.tau, dt);
-        }
-    }
-    worst
+/// The paper scenario exactly as `flotilla simulate --config config/paper.toml` runs it
+/// (stepping, metrics and the trajectory log; no file output).
+fn run_paper_scenario(cfg: &Config) -> f64 {
+    let r = scenario::run(cfg, &RunOptions::default()).expect("paper scenario");
+    assert!(r.metrics.completed, "the paper scenario stopped early");
+    r.metrics.blf_ratio_max
 }
 
 fn full_scenario(c: &mut Criterion) {
     let mut g = c.benchmark_group("paper_scenario");
     g.sample_size(10);
+    let cfg = Config::paper();
     g.bench_function("six_boats_400s_dt_1ms", |b| {
-        b.iter(|| black_box(run_paper_scenario()))
+        b.iter(|| black_box(run_paper_scenario(&cfg)))
     });
     g.finish();
 }

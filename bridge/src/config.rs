@@ -159,6 +159,66 @@ pub struct BridgeRaw {
     /// Telemetry log file.
     #[serde(default)]
     pub tlog: Option<String>,
+    /// MAVLink 2 signing key file (32 raw bytes or 64 hex digits), relative to the config
+    /// file's directory; [`Config::load`] resolves it and checks the file. The key itself is
+    /// never in the config.
+    #[serde(default)]
+    pub signing_key_file: Option<String>,
+    /// A pose this far (m) from the one predicted by the last pose and the observer's
+    /// velocity is a GPS jump: the boat is held (docs/operations.md, "Bad telemetry").
+    #[serde(default = "default_max_position_jump_m")]
+    pub max_position_jump_m: f64,
+    /// This many bad telemetry samples of one message in a row hold the boat (>= 1).
+    #[serde(default = "default_bad_samples_to_hold")]
+    pub bad_samples_to_hold: u32,
+    /// Mean speed (m/s) at which a returning boat's shifted slot moves back to its slot.
+    #[serde(default = "default_rejoin_speed_mps")]
+    pub rejoin_speed_mps: f64,
+    /// Mean heading rate (rad/s) of the same shift.
+    #[serde(default = "default_rejoin_yaw_rate_radps")]
+    pub rejoin_yaw_rate_radps: f64,
+}
+
+fn default_max_position_jump_m() -> f64 {
+    5.0
+}
+fn default_bad_samples_to_hold() -> u32 {
+    5
+}
+fn default_rejoin_speed_mps() -> f64 {
+    0.1
+}
+fn default_rejoin_yaw_rate_radps() -> f64 {
+    0.1
+}
+
+/// `[distributed]` (run only): one `flotilla run --boat K` per boat, exchanging state over a
+/// shared MAVLink link (docs/distributed.md).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DistributedRaw {
+    /// The shared link: `udpout:HOST:PORT` (a hub that forwards to every other instance).
+    pub link: String,
+    /// A neighbour's data older than this (s) is not used as fresh.
+    #[serde(default = "default_neighbour_max_age_s")]
+    pub neighbour_max_age_s: f64,
+    /// "extrapolate" | "stop": what a boat does with a stale neighbour.
+    #[serde(default = "default_stale_neighbour")]
+    pub stale_neighbour: String,
+    /// The start time is this long after the start command (s): time for every instance to
+    /// hear and acknowledge it.
+    #[serde(default = "default_start_lead_s")]
+    pub start_lead_s: f64,
+}
+
+fn default_neighbour_max_age_s() -> f64 {
+    0.5
+}
+fn default_stale_neighbour() -> String {
+    "extrapolate".to_owned()
+}
+fn default_start_lead_s() -> f64 {
+    1.0
 }
 
 fn default_origin_lat_deg() -> f64 {
@@ -198,6 +258,8 @@ pub struct Config {
     pub boats: Vec<BoatConfig>,
     /// `[bridge]`, if present.
     pub bridge: Option<BridgeRaw>,
+    /// `[distributed]`, if present.
+    pub distributed: Option<DistributedRaw>,
 }
 
 /// A parsed MAVLink endpoint string.
@@ -410,13 +472,14 @@ impl OutputRaw {
     }
 }
 
-const SECTIONS: [&str; 6] = [
+const SECTIONS: [&str; 7] = [
     "scenario",
     "vessel",
     "controller",
     "leader",
     "boat",
     "bridge",
+    "distributed",
 ];
 
 // ---------------------------------------------------------------- loading
@@ -539,7 +602,26 @@ impl Config {
                 rule: format!("cannot be read: {e}"),
             }],
         })?;
-        Config::from_toml_str(&text, &name)
+        let mut cfg = Config::from_toml_str(&text, &name)?;
+        // The signing key file is relative to the config's directory; a bad one is refused
+        // here, with the config, before anything is sent.
+        if let Some(br) = &mut cfg.bridge {
+            if let Some(file) = &br.signing_key_file {
+                let dir = path.parent().unwrap_or_else(|| Path::new(""));
+                let key_path = dir.join(file);
+                if let Err(e) = crate::runtime::signing::SigningKey::load(&key_path) {
+                    return Err(ConfigError {
+                        path: name,
+                        problems: vec![Problem {
+                            key: "bridge.signing_key_file".into(),
+                            rule: e.to_string(),
+                        }],
+                    });
+                }
+                br.signing_key_file = Some(key_path.display().to_string());
+            }
+        }
+        Ok(cfg)
     }
 
     /// Validate config text; `origin` names it in errors (a path or a label).
@@ -621,6 +703,8 @@ impl Config {
             ),
         }
         let bridge: Option<BridgeRaw> = section("bridge", table.remove("bridge"), &mut p);
+        let distributed: Option<DistributedRaw> =
+            section("distributed", table.remove("distributed"), &mut p);
 
         // ---- rules per section
         let scenario = scenario.map(|s| check_scenario(&s, &mut p));
@@ -639,6 +723,9 @@ impl Config {
         check_distinct(&boats, bridge.as_ref(), &mut p);
         if let Some(b) = &bridge {
             check_bridge(b, &mut p);
+        }
+        if let Some(d) = &distributed {
+            check_distributed(d, bridge.is_some(), &mut p);
         }
 
         // ---- the graph (A1) and the barrier at t = 0 (A5), when the boats are all readable
@@ -684,6 +771,7 @@ impl Config {
             leader_start_delay_s: leader.1,
             boats: boats.into_iter().flatten().collect(),
             bridge,
+            distributed,
         };
         // The core has its own parameter rules; run them too so nothing slips through.
         let mut p = Problems::default();
@@ -1096,7 +1184,9 @@ fn check_boat(
 
 fn check_distinct(boats: &[Option<BoatConfig>], bridge: Option<&BridgeRaw>, p: &mut Problems) {
     let mut names: HashMap<&str, usize> = HashMap::new();
-    let mut sysids: BTreeMap<u8, usize> = BTreeMap::new();
+    // System ids are distinct per endpoint (boats without one count as one group): the
+    // router keys boats by (link, sysid), so a swarm past 8-bit ids reuses them on other links.
+    let mut sysids: BTreeMap<(Option<&str>, u8), usize> = BTreeMap::new();
     let mut endpoints: HashMap<String, (usize, Option<u8>)> = HashMap::new();
     for (i, b) in boats.iter().enumerate() {
         let Some(b) = b else { continue };
@@ -1113,13 +1203,13 @@ fn check_distinct(boats: &[Option<BoatConfig>], bridge: Option<&BridgeRaw>, p: &
             names.insert(&b.name, i);
         }
         if let Some(s) = b.sysid {
-            if let Some(&j) = sysids.get(&s) {
+            if let Some(&j) = sysids.get(&(b.endpoint.as_deref(), s)) {
                 p.push(
                     format!("boat[{}].sysid", i + 1),
                     format!("duplicate sysid {s}: boat {} has it already", j + 1),
                 );
             } else {
-                sysids.insert(s, i);
+                sysids.insert((b.endpoint.as_deref(), s), i);
             }
         }
         if let Some(e) = &b.endpoint {
@@ -1153,7 +1243,11 @@ fn check_distinct(boats: &[Option<BoatConfig>], bridge: Option<&BridgeRaw>, p: &
         }
     }
     if let Some(br) = bridge {
-        if let Some(&j) = sysids.get(&br.sysid) {
+        let boat = sysids
+            .iter()
+            .find(|((_, s), _)| *s == br.sysid)
+            .map(|(_, j)| *j);
+        if let Some(j) = boat {
             p.push(
                 "bridge.sysid",
                 format!(
@@ -1190,6 +1284,15 @@ fn check_bridge(b: &BridgeRaw, p: &mut Problems) {
     }
     p.positive("bridge.telemetry_rate_hz", b.telemetry_rate_hz);
     p.positive("bridge.position_timeout_s", b.position_timeout_s);
+    p.positive("bridge.max_position_jump_m", b.max_position_jump_m);
+    p.positive("bridge.rejoin_speed_mps", b.rejoin_speed_mps);
+    p.positive("bridge.rejoin_yaw_rate_radps", b.rejoin_yaw_rate_radps);
+    if b.bad_samples_to_hold == 0 {
+        p.push(
+            "bridge.bad_samples_to_hold",
+            "must be >= 1 (0 would hold on good samples)".to_owned(),
+        );
+    }
     if !matches!(b.on_boat_lost.as_str(), "continue" | "stop") {
         p.push(
             "bridge.on_boat_lost",
@@ -1206,6 +1309,37 @@ fn check_bridge(b: &BridgeRaw, p: &mut Problems) {
                 format!("cannot be parsed: {rule}"),
             );
         }
+    }
+}
+
+fn check_distributed(d: &DistributedRaw, has_bridge: bool, p: &mut Problems) {
+    if !has_bridge {
+        p.push(
+            "distributed",
+            "needs a [bridge] table (sysid, origin, rates are shared by every instance)",
+        );
+    }
+    match parse_endpoint(&d.link) {
+        Ok(Endpoint::UdpOut { .. }) => {}
+        Ok(_) => p.push(
+            "distributed.link",
+            format!(
+                "\"{}\": only udpout:HOST:PORT (a hub that forwards to every instance) is supported",
+                d.link
+            ),
+        ),
+        Err(rule) => p.push("distributed.link", format!("cannot be parsed: {rule}")),
+    }
+    p.positive("distributed.neighbour_max_age_s", d.neighbour_max_age_s);
+    p.positive("distributed.start_lead_s", d.start_lead_s);
+    if !matches!(d.stale_neighbour.as_str(), "extrapolate" | "stop") {
+        p.push(
+            "distributed.stale_neighbour",
+            format!(
+                "must be \"extrapolate\" or \"stop\" (got \"{}\")",
+                d.stale_neighbour
+            ),
+        );
     }
 }
 

@@ -5,8 +5,10 @@
 //! - [`config`]: the one TOML configuration that drives every command.
 //! - [`scenario`]: the paper's scenario in process (`flotilla simulate`), metrics and plots.
 //! - [`runtime`]: the MAVLink bridge around the core (`flotilla run`, `flotilla demo`).
+//! - [`scale`]: lattice swarms of N boats for the scale measurements (`flotilla scale-config`).
 
 pub mod config;
 pub mod control;
 pub mod runtime;
+pub mod scale;
 pub mod scenario;

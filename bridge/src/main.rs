@@ -18,6 +18,10 @@ enum Command {
     Run(flotilla::runtime::cli::RunArgs),
     /// The paper's swarm on simulated boats over loopback UDP, with metrics and plots.
     Demo(flotilla::runtime::cli::DemoArgs),
+    /// Print a lattice swarm of N boats (bounded in-degree) as a config, for scale runs.
+    ScaleConfig(flotilla::scale::ScaleConfigArgs),
+    /// Plot tests/scale/measure.sh results: bridge cost and latency against N and D.
+    ScalePlot(flotilla::scale::ScalePlotArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -26,5 +30,7 @@ fn main() -> anyhow::Result<()> {
         Command::Simulate(args) => flotilla::scenario::cli::run(args),
         Command::Run(args) => flotilla::runtime::cli::run(args),
         Command::Demo(args) => flotilla::runtime::cli::demo(args),
+        Command::ScaleConfig(args) => flotilla::scale::run_scale_config(args),
+        Command::ScalePlot(args) => flotilla::scale::run_scale_plot(args),
     }
 }

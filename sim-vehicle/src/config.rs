@@ -213,12 +213,8 @@ impl SimConfig {
         if cfg.gps_delay_s < 0.0 {
             problems.push("[sim] gps_delay_s: must be >= 0".into());
         }
-        let mut seen = std::collections::HashSet::new();
-        for b in &cfg.boats {
-            if !seen.insert(b.sysid) {
-                problems.push(format!("[[boat]] sysid {}: used twice", b.sysid));
-            }
-        }
+        // System ids may repeat: every boat has its own UDP port, and a swarm of more than 255
+        // boats (the bridge's scale configs) has no other way with 8-bit MAVLink ids.
         if problems.is_empty() {
             Ok(cfg)
         } else {
@@ -235,8 +231,12 @@ impl SimConfig {
         let mut out: Vec<BoatInit> = self.boats.iter().take(n).copied().collect();
         let mut next_id = 1u8;
         while out.len() < n {
-            while out.iter().any(|b| b.sysid == next_id) {
-                next_id = next_id.wrapping_add(1);
+            // The next free id while there is one (at most 255 tries), then ids repeat.
+            for _ in 0..255 {
+                if !out.iter().any(|b| b.sysid == next_id) {
+                    break;
+                }
+                next_id = next_id.checked_add(1).unwrap_or(1);
             }
             let k = out.len() as f64;
             out.push(BoatInit {

@@ -142,6 +142,15 @@ impl BoatLink {
         self.encode_all(out, unix_us)
     }
 
+    /// Vehicle time of the next telemetry due on the clock (None in lockstep, where setpoints
+    /// move time, or when nothing streams); see [`BoatVehicle::next_due`].
+    pub fn next_due(&self) -> Option<Duration> {
+        match self.lockstep {
+            Some(_) => None,
+            None => self.vehicle.next_due(),
+        }
+    }
+
     /// The HEARTBEAT, encoded (lockstep sends it on wall time).
     pub fn heartbeat(&mut self, unix_us: u64) -> Vec<Vec<u8>> {
         let hb = self.vehicle.heartbeat();

@@ -83,8 +83,8 @@ fn main() -> anyhow::Result<()> {
         bail!("--lockstep-step-ms must be at least 1");
     }
     let boats = args.boats.unwrap_or(config.boats.len());
-    if boats == 0 || boats > 250 {
-        bail!("--boats {boats}: must be 1..=250");
+    if boats == 0 || boats > 10_000 {
+        bail!("--boats {boats}: must be 1..=10000");
     }
     let signing_key = args
         .signing_key

@@ -70,8 +70,12 @@ pub enum RunError {
     },
 }
 
-/// Wall-clock period of the physics / telemetry loop when running on time.
+/// Wall-clock period of the loop in lockstep (time moves with setpoints there).
 const TICK: Duration = Duration::from_millis(2);
+/// On time, a boat sleeps until its next telemetry falls due, at most this long (so timeouts
+/// found by the physics catch-up go out within it). Polling every 2 ms instead cost 1000 boats
+/// more than a core in timer wake-ups alone (docs/performance.md, "At scale").
+const MAX_IDLE: Duration = Duration::from_millis(20);
 
 /// Bind every boat, print one line per boat (`boat K sysid S udp ADDR`) on stdout, run until
 /// `shutdown` turns true. With `signing_key` every boat requires signed traffic and signs its
@@ -265,19 +269,37 @@ impl BoatTask {
         self.start.elapsed().mul_f64(self.speedup)
     }
 
+    /// When to tick next: the next telemetry due (on time), or one [`TICK`] (lockstep).
+    fn next_wake(&self) -> Instant {
+        let now = Instant::now();
+        if self.lockstep {
+            return now + TICK;
+        }
+        let idle = now + MAX_IDLE;
+        match self.link.next_due() {
+            Some(due) => (self.start + due.div_f64(self.speedup)).clamp(now, idle),
+            None => idle,
+        }
+    }
+
     async fn run(mut self) {
         let mut buf = vec![0u8; 65_536];
-        let mut tick = tokio::time::interval(TICK);
-        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        let tick = tokio::time::sleep(Duration::ZERO);
+        tokio::pin!(tick);
         let mut heartbeat = tokio::time::interval(Duration::from_secs(1));
         heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let lockstep = self.lockstep;
+        // One shutdown future for the whole loop, not a new one per wake-up.
+        let mut shutdown = self.shutdown.clone();
+        let stop = shutdown.changed();
+        tokio::pin!(stop);
         loop {
             tokio::select! {
-                _ = self.shutdown.changed() => break,
-                _ = tick.tick() => {
+                _ = &mut stop => break,
+                () = &mut tick => {
                     let out = self.link.tick(self.clock(), unix_us());
                     self.send_all(out).await;
+                    tick.as_mut().reset(self.next_wake().into());
                 }
                 _ = heartbeat.tick(), if lockstep => {
                     let out = self.link.heartbeat(unix_us());
@@ -289,6 +311,11 @@ impl BoatTask {
                         let handled = self.link.datagram(&buf[..n], self.clock(), unix_us());
                         log_events(&handled.events, from);
                         self.send_all(handled.send).await;
+                        // A new stream rate or a queued message may be due sooner.
+                        let wake = self.next_wake();
+                        if wake < tick.deadline().into_std() {
+                            tick.as_mut().reset(wake.into());
+                        }
                     }
                     // ICMP port unreachable from a vanished peer shows up here on Linux:
                     // transient, the peer times out.

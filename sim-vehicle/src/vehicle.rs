@@ -487,6 +487,21 @@ impl BoatVehicle {
         out
     }
 
+    /// Vehicle time at which [`Self::tick`] next has something to send: now if messages are
+    /// pending, else the earliest stream due (None: nothing streams). Physics does not need
+    /// ticks (a tick catches up in 1 ms steps), so a runtime may sleep until then; timeouts
+    /// found while catching up go out at that tick.
+    pub fn next_due(&self) -> Option<Duration> {
+        if !self.pending.is_empty() || (self.has_position() && !self.home_sent) {
+            return Some(self.time);
+        }
+        self.streams
+            .iter()
+            .filter(|s| s.interval.is_some())
+            .map(|s| s.next_due)
+            .min()
+    }
+
     /// The HEARTBEAT now (the runtime sends it on wall time in lockstep).
     pub fn heartbeat(&self) -> MavMessage {
         let mut base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;

@@ -13,6 +13,8 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+pub mod faults;
+pub use faults::{DirStats, FaultRelay, Faults, RelayStats};
 pub use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader, MavlinkReader, Message};
 
@@ -405,70 +407,6 @@ pub fn read_tlog(path: &Path) -> Vec<(u64, u8, u8, Option<MavMessage>)> {
         i += 8 + len;
     }
     out
-}
-
-/// A UDP relay between a bridge (client side) and one boat: forwards both ways until cut, so
-/// a test can silence one boat's telemetry. Runs on its own thread, stops when dropped.
-#[derive(Debug)]
-pub struct Relay {
-    /// Where the bridge should send (the relay's address).
-    pub addr: SocketAddr,
-    cut: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-}
-
-impl Relay {
-    /// Relay to `boat`.
-    ///
-    /// # Panics
-    /// If the socket cannot be bound.
-    #[must_use]
-    pub fn new(boat: SocketAddr) -> Self {
-        use std::sync::atomic::{AtomicBool, Ordering};
-        let front = UdpSocket::bind("127.0.0.1:0").expect("bind relay");
-        let back = UdpSocket::bind("127.0.0.1:0").expect("bind relay");
-        front
-            .set_read_timeout(Some(Duration::from_millis(5)))
-            .expect("timeout");
-        back.set_read_timeout(Some(Duration::from_millis(5)))
-            .expect("timeout");
-        let addr = front.local_addr().expect("addr");
-        let cut = std::sync::Arc::new(AtomicBool::new(false));
-        let stop = std::sync::Arc::new(AtomicBool::new(false));
-        let (c, s) = (cut.clone(), stop.clone());
-        std::thread::spawn(move || {
-            let mut client: Option<SocketAddr> = None;
-            let mut buf = [0u8; 65536];
-            while !s.load(Ordering::Relaxed) {
-                while let Ok((n, from)) = front.recv_from(&mut buf) {
-                    client = Some(from);
-                    let _ = back.send_to(&buf[..n], boat);
-                }
-                while let Ok((n, _)) = back.recv_from(&mut buf) {
-                    if let (Some(cl), false) = (client, c.load(Ordering::Relaxed)) {
-                        let _ = front.send_to(&buf[..n], cl);
-                    }
-                }
-            }
-        });
-        Self { addr, cut, stop }
-    }
-
-    /// Stop forwarding the boat's frames to the bridge (the bridge's still reach the boat).
-    pub fn cut(&self) {
-        self.cut.store(true, std::sync::atomic::Ordering::Relaxed);
-    }
-
-    /// Forward again (the link is back).
-    pub fn restore(&self) {
-        self.cut.store(false, std::sync::atomic::Ordering::Relaxed);
-    }
-}
-
-impl Drop for Relay {
-    fn drop(&mut self) {
-        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    }
 }
 
 /// Whole MAVLink frames out of a byte stream (start byte, length, flags: v1 6 + len + 2,

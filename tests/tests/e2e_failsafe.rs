@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use flotilla_tests::{
-    config_for, read_tlog, repo_root, scratch_dir, start_bridge, start_sim, Bridge, Gcs,
-    MavMessage, Relay, Rx, Sim,
+    config_for, read_tlog, repo_root, scratch_dir, start_bridge, start_sim, Bridge, FaultRelay,
+    Faults, Gcs, MavMessage, Rx, Sim,
 };
 use mavlink::dialects::ardupilotmega::{MavCmd, MavResult};
 
@@ -17,7 +17,7 @@ const HOLD: u32 = 4;
 
 /// Sim (lockstep, 5 ms per setpoint) + `flotilla run --arm --lockstep` on six boats, a GCS on
 /// the bridge's ground-station port, and the config's tlog path.
-fn swarm(name: &str, edits: &[(&str, &str)]) -> (Sim, Bridge, Gcs, PathBuf, Relay) {
+fn swarm(name: &str, edits: &[(&str, &str)]) -> (Sim, Bridge, Gcs, PathBuf, FaultRelay) {
     let dir = scratch_dir(name);
     let text = std::fs::read_to_string(repo_root().join("config/sim-swarm.toml")).unwrap();
     let text = edits.iter().fold(text, |t, (from, to)| {
@@ -39,7 +39,7 @@ fn swarm(name: &str, edits: &[(&str, &str)]) -> (Sim, Bridge, Gcs, PathBuf, Rela
     let tlog = dir.join("run.tlog");
     let cfg = dir.join("run.toml");
     // Boat 3 is reached through a relay that a test can cut.
-    let relay = Relay::new(sim.boats[2]);
+    let relay = FaultRelay::new(sim.boats[2], Faults::default(), Faults::default(), 3);
     let mut endpoints = sim.boats.clone();
     endpoints[2] = relay.addr;
     std::fs::write(
@@ -47,10 +47,20 @@ fn swarm(name: &str, edits: &[(&str, &str)]) -> (Sim, Bridge, Gcs, PathBuf, Rela
         config_for(&text, &endpoints, &["udpin:127.0.0.1:0"], Some(&tlog)),
     )
     .unwrap();
+    // The controllers' states next to the tlog (`states_csv`).
+    let states = dir.join("states.csv");
     let bridge = start_bridge(
         &cfg,
         1,
-        &["--arm", "--lockstep", "--set-param", "MOT_SLEWRATE=0", "-v"],
+        &[
+            "--arm",
+            "--lockstep",
+            "--set-param",
+            "MOT_SLEWRATE=0",
+            "-v",
+            "--states-csv",
+            states.to_str().unwrap(),
+        ],
     );
     let gcs = Gcs::new(bridge.gcs[0], 255);
     (sim, bridge, gcs, tlog, relay)
@@ -126,7 +136,7 @@ fn failsafe_stale_position_gives_neutral_and_hold_within_1s() {
     wait_driving(&mut gcs);
     // Boat 3's telemetry stops reaching the bridge (the bridge's frames still reach it).
     let sent = Instant::now();
-    relay.cut();
+    relay.cut_from_boat();
     let held = gcs
         .recv_until(Duration::from_secs(3), |rx| {
             statustext(rx).is_some_and(|t| t.contains("boat3: held: position lost"))
@@ -159,26 +169,44 @@ fn failsafe_stale_position_gives_neutral_and_hold_within_1s() {
         "boat 3 back in MANUAL after the link returned"
     );
     // In lockstep the others' vehicle time ran on much faster than wall time while boat 3
-    // held: it comes back metres out of its slot (measured at 23:03 UTC: |z1_x| = 2.62 m
-    // against k_b = 0.6 m), outside the barrier set, where the law is undefined. The bridge
-    // must say so and keep it held rather than drive it into the barrier failsafe again.
-    gcs.recv_until(Duration::from_secs(5), |rx| {
-        statustext(rx).is_some_and(|t| t.contains("boat3: cannot rejoin: outside barrier on axis"))
-    })
-    .expect("STATUSTEXT `boat3: cannot rejoin: outside barrier on axis ..`");
-    let hold = gcs.recv_until(Duration::from_secs(3), |rx| {
-        heartbeat_mode(rx, 3) == Some(HOLD)
-    });
-    assert!(hold.is_some(), "boat 3 back in HOLD after `cannot rejoin`");
+    // held: it comes back metres out of its slot (23:03 UTC: |z1_x| = 2.62 m against
+    // k_b = 0.6 m). The bridge drives it back with its slot shifted (docs/control-law.md,
+    // "Return to slot") instead of refusing, and says when it is a member again.
+    let back = gcs
+        .recv_until(Duration::from_secs(10), |rx| {
+            statustext(rx).is_some_and(|t| {
+                t.contains("boat3: returning to slot") || t.contains("boat3: cannot rejoin")
+            })
+        })
+        .expect("STATUSTEXT `boat3: returning to slot`");
+    let text = statustext(&back).unwrap();
+    assert!(text.contains("returning to slot"), "{text}");
+    eprintln!("{text}");
+    // Vehicle time of boat 3 at the return, from its named values.
+    let b3_time = |rx: &Rx| match &rx.msg {
+        Some(MavMessage::NAMED_VALUE_FLOAT(v)) if v.name.to_str().unwrap_or("") == "b3_err" => {
+            Some(v.time_boot_ms)
+        }
+        _ => None,
+    };
+    let t_back_ms = gcs
+        .recv_until(Duration::from_secs(5), |rx| b3_time(rx).is_some())
+        .and_then(|rx| b3_time(&rx))
+        .expect("boat 3's named values after the return");
+    let mut rejoined = false;
     let mut looped = None;
-    gcs.recv_until(Duration::from_secs(3), |rx| {
-        looped = statustext(rx).filter(|t| t.contains("boat3: held: controller"));
-        looped.is_some()
-    });
-    assert_eq!(
-        looped, None,
-        "a boat that cannot rejoin is not driven into the failsafe"
-    );
+    gcs.recv_until(Duration::from_secs(60), |rx| {
+        if let Some(t) = statustext(rx) {
+            rejoined |= t.contains("boat3: rejoined formation");
+            if t.contains("boat3: held") || t.contains("boat3: cannot rejoin") {
+                looped = Some(t);
+            }
+        }
+        looped.is_some() || b3_time(rx).is_some_and(|t| t >= t_back_ms + REJOIN_RUN_MS)
+    })
+    .expect("boat 3's vehicle time runs on after the return");
+    assert_eq!(looped, None, "boat 3 is driven back, not held again");
+    assert!(rejoined, "STATUSTEXT `boat3: rejoined formation`");
     // The others carry on (on_boat_lost = continue): boat 1's heartbeat is still MANUAL.
     let hb1 = gcs
         .recv_until(Duration::from_secs(3), |rx| heartbeat_mode(rx, 1).is_some())
@@ -193,12 +221,79 @@ fn failsafe_stale_position_gives_neutral_and_hold_within_1s() {
         !after.is_empty(),
         "neutral overrides sent to boat 3 after the hold"
     );
-    // Neutral until the rejoin attempt; it is checked before any force is sent.
+    let driven = overrides_after(&tlog, 3, "boat3: returning to slot");
     assert!(
-        after.iter().all(|c| *c == [1500, 1500, 1500]),
-        "non-neutral after hold: {:?}",
-        after.iter().find(|c| **c != [1500, 1500, 1500])
+        driven.iter().any(|c| *c != [1500, 1500, 1500]),
+        "boat 3 driven after the return"
     );
+    // The states: no barrier broke on any boat, and boat 3 tracks its slot again.
+    let (blf_max, err) = rejoin_figures(&tlog.with_file_name("states.csv"), 3, [-0.6, 1.2]);
+    eprintln!(
+        "blf_ratio max {blf_max:.4}; boat 3 back at t = {:.2} s with error {:.4} m; \
+         max error from +{} s on {:.4} m",
+        err.0,
+        err.1,
+        REJOIN_WITHIN_MS / 1000,
+        err.2
+    );
+    assert!(blf_max < 1.0, "a barrier broke: blf_ratio max {blf_max}");
+    assert!(
+        err.2 < REJOIN_ERROR_M,
+        "boat 3's error {} s after its return: max {:.4} m >= {REJOIN_ERROR_M} m",
+        REJOIN_WITHIN_MS / 1000,
+        err.2
+    );
+}
+
+/// Vehicle time after the return within which the returning boat's error is back under
+/// [`REJOIN_ERROR_M`].
+const REJOIN_WITHIN_MS: u32 = 30_000;
+/// Vehicle time the run goes on after the return (rows after `REJOIN_WITHIN_MS`).
+const REJOIN_RUN_MS: u32 = 40_000;
+/// Position error bound after a rejoin, m.
+const REJOIN_ERROR_M: f64 = 0.02;
+
+/// From the states CSV: max blf_ratio over every row of every boat, and for `boat`
+/// (offset `mu`) the leader time of its return (the first row after a gap of more than
+/// 0.5 s), its error then, and the max error from `REJOIN_WITHIN_MS` after it on.
+fn rejoin_figures(path: &Path, boat: usize, mu: [f64; 2]) -> (f64, (f64, f64, f64)) {
+    let mut r = csv::Reader::from_path(path).expect("states CSV");
+    let h = r.headers().unwrap().clone();
+    let col = |name: &str| h.iter().position(|c| c == name).unwrap();
+    let (cb, ct, cx, cy, cxd, cyd, cblf) = (
+        col("boat"),
+        col("t_s"),
+        col("x_m"),
+        col("y_m"),
+        col("x_d_m"),
+        col("y_d_m"),
+        col("blf_ratio"),
+    );
+    let mut blf_max: f64 = 0.0;
+    let mut rows = Vec::new();
+    for rec in r.records() {
+        let rec = rec.unwrap();
+        let f = |c: usize| rec[c].parse::<f64>().unwrap();
+        blf_max = blf_max.max(f(cblf));
+        if rec[cb].parse::<usize>().unwrap() == boat {
+            let e = (f(cx) - f(cxd) - mu[0]).hypot(f(cy) - f(cyd) - mu[1]);
+            rows.push((f(ct), e));
+        }
+    }
+    let back = rows
+        .windows(2)
+        .find(|w| w[1].0 - w[0].0 > 0.5)
+        .map(|w| w[1])
+        .expect("a gap in the returning boat's rows (its hold)");
+    let t_settled = back.0 + f64::from(REJOIN_WITHIN_MS) * 1e-3;
+    let after: Vec<f64> = rows
+        .iter()
+        .filter(|(t, _)| *t >= t_settled)
+        .map(|(_, e)| *e)
+        .collect();
+    assert!(!after.is_empty(), "rows after t = {t_settled:.1} s");
+    let max_after = after.iter().copied().fold(0.0, f64::max);
+    (blf_max, (back.0, back.1, max_after))
 }
 
 #[test]

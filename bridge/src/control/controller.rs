@@ -25,7 +25,7 @@
 //! Nothing here allocates after [`Controller::new`].
 
 use super::graph::BoatLinks;
-use super::math::{pose_diff, rotation, saturate, wrap_angle, Rot};
+use super::math::{advance_pose, pose_diff, saturate, wrap_angle, Rot};
 use super::params::{ControllerParams, Law, MAX_NODES};
 use super::rbf::{HVec, PoseHistory, RbfLayer};
 use super::reference::Reference;
@@ -53,15 +53,13 @@ pub struct Neighbour {
 
 impl Neighbour {
     /// The neighbour as it is predicted `dt_s` later (negative: earlier), holding its body
-    /// velocity estimate: eta_j + R(psi_j + r_j dt / 2) nu_hat_j dt (the midpoint heading makes
-    /// a steady turn exact to second order). Used when its sample is not of the same instant
-    /// as the boat's own (docs/control-law.md, "Neighbours of another instant").
+    /// velocity estimate ([`advance_pose`]: the exact arc of Eq. 1). Used when its sample is
+    /// not of the same instant as the boat's own (docs/control-law.md, "Neighbours of another
+    /// instant") and for stale data in distributed mode.
     #[must_use]
     pub fn advanced(&self, dt_s: f64) -> Self {
-        let psi_mid = self.eta[2] + 0.5 * self.nu_hat[2] * dt_s;
-        let rate = rotation(psi_mid) * self.nu_hat;
         Self {
-            eta: self.eta + rate * dt_s,
+            eta: advance_pose(&self.eta, &self.nu_hat, dt_s),
             ..*self
         }
     }
@@ -934,10 +932,10 @@ mod tests {
             eta: Vec3::zeros(),
             ..n
         };
-        // Unit radius circle about (0, 1): after 0.1 s the chord is off the arc by < 1e-3 dt.
+        // Unit radius circle about (0, 1): exactly on the arc.
         let p = turn.advanced(0.1).eta;
         let exact = Vec3::new(0.1f64.sin(), 1.0 - 0.1f64.cos(), 0.1);
-        assert!((p - exact).norm() < 1e-4, "{p} vs {exact}");
+        assert!((p - exact).norm() < 1e-12, "{p} vs {exact}");
     }
 
     fn mbar() -> Mat3 {

@@ -96,6 +96,30 @@ pub fn pose_diff(a: &Vec3, b: &Vec3) -> Vec3 {
     Vec3::new(a.x - b.x, a.y - b.y, wrap_angle(a.z - b.z))
 }
 
+/// The pose reached from `eta` (m, m, rad; NED) after `dt_s` of the constant body velocity
+/// `nu` (m/s, m/s, rad/s): the exact solution of eta_dot = R(psi) nu (Eq. 1) with nu constant,
+/// an arc of radius u / r (a straight line when r = 0). `dt_s` may be negative (earlier).
+#[must_use]
+pub fn advance_pose(eta: &Vec3, nu: &Vec3, dt_s: f64) -> Vec3 {
+    let (u, v, r) = (nu[0], nu[1], nu[2]);
+    let dpsi = r * dt_s;
+    let half = 0.5 * dpsi;
+    // integral_0^T (cos, sin)(psi0 + r t) dt = T sinc(r T / 2) (cos, sin)(psi0 + r T / 2)
+    let sinc = if half.abs() < 1e-9 {
+        1.0
+    } else {
+        half.sin() / half
+    };
+    let mid = eta[2] + half;
+    let ic = dt_s * sinc * mid.cos();
+    let is = dt_s * sinc * mid.sin();
+    Vec3::new(
+        eta[0] + u * ic - v * is,
+        eta[1] + u * is + v * ic,
+        eta[2] + dpsi,
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

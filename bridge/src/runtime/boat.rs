@@ -21,11 +21,13 @@ use tracing::{debug, info, warn, Instrument};
 
 use super::geo::{Origin, Unwrap};
 use super::output::{self, Profile, RcCal, RcChannel};
+use super::rejoin::{slot_neighbour, Rejoin};
 use super::route::LinkId;
 use super::settings::BoatSettings;
+use super::telemetry_check::{self as check, Action, Bad, BoatSafety, Stream, TelemetryGuard};
 use super::wire::{char_array, char_text, Frame, Msg};
 use crate::control::{
-    ControlError, ControlOutput, Controller, Neighbour, Reference, ReferencePath, Vec3,
+    rotation, ControlError, ControlOutput, Controller, Neighbour, Reference, ReferencePath, Vec3,
 };
 
 /// Where an outgoing message goes.
@@ -71,9 +73,13 @@ pub enum HoldReason {
     Controller(String),
     /// The operator or another boat's failsafe; latched until Engage.
     Operator(String),
-    /// Back after a position loss, but outside the barrier set (|z1_l| >= k_b_l): the law is
-    /// undefined there, so the boat is not driven; latched until Engage.
+    /// Back after a position loss, but outside the barrier set (|z1_l| >= k_b_l) even with
+    /// the slot shift of the rejoin: the law is undefined there, so the boat is not driven;
+    /// latched until Engage.
     CannotRejoin(String),
+    /// Telemetry failed its checks ([`super::telemetry_check`]): the text names what; latched
+    /// until Engage (the operator decides whether the sensors are fine again).
+    BadTelemetry(String),
 }
 
 /// Where a boat is in its life.
@@ -102,6 +108,9 @@ pub struct BoatSnapshot {
     pub nu_hat: Vec3,
     /// Vehicle time of the latest pose, ms.
     pub time_boot_ms: u32,
+    /// Leader time (s) of the latest pose, once the boat is driving: a neighbour's pose is
+    /// advanced by the difference to the instant of the boat's own sample.
+    pub eta_leader_t_s: Option<f64>,
     /// Vehicle mode and armed state from the last heartbeat.
     pub mode: Option<u32>,
     /// Armed bit of the last heartbeat.
@@ -118,6 +127,11 @@ pub struct BoatSnapshot {
     pub tau: Vec3,
     /// Control steps taken.
     pub steps: u64,
+    /// The boats that hear this one use its slot, not its pose (held, lost, or on its way
+    /// back: docs/control-law.md, "A held neighbour").
+    pub stand_in: bool,
+    /// Telemetry samples that failed their checks since the start (dropped or holding).
+    pub bad_samples: u64,
 }
 
 impl Default for BoatSnapshot {
@@ -127,6 +141,7 @@ impl Default for BoatSnapshot {
             eta: None,
             nu_hat: Vec3::zeros(),
             time_boot_ms: 0,
+            eta_leader_t_s: None,
             mode: None,
             armed: false,
             driving_ready: false,
@@ -135,6 +150,8 @@ impl Default for BoatSnapshot {
             tracking_error_m: 0.0,
             tau: Vec3::zeros(),
             steps: 0,
+            stand_in: false,
+            bad_samples: 0,
         }
     }
 }
@@ -182,6 +199,8 @@ pub struct BoatContext {
     pub set_params: Vec<(String, f32)>,
     /// Woken whenever a boat publishes (lockstep: boats wait for the slowest one).
     pub published: Arc<tokio::sync::Notify>,
+    /// Telemetry checks and rejoin limits.
+    pub safety: BoatSafety,
 }
 
 /// The parameters read at connect (MAV_GCS_SYSID is the 4.7 name of SYSID_MYGCS: either).
@@ -213,6 +232,9 @@ const LOCKSTEP_KICK: Duration = Duration::from_millis(60);
 /// The same while driving: only a lost datagram stalls the loop; kick well before the
 /// position timeout, with the last command (what a real boat keeps applying).
 const LOCKSTEP_KICK_DRIVING: Duration = Duration::from_millis(200);
+/// Longest time a neighbour's pose is advanced (or taken back) to the boat's own instant;
+/// older data is the position timeout's business.
+const MAX_ALIGN_S: f64 = 0.25;
 /// Vehicle time going back by more than this is a reboot.
 const REBOOT_BACKSTEP_MS: u32 = 1000;
 /// Message ids.
@@ -274,6 +296,13 @@ struct Boat {
     last_cmd: Option<Msg>,
     /// Back from a position loss: the next controller is a cold start that must be checked.
     rejoining: bool,
+    /// The return to the slot in progress (its shift d(t)).
+    rejoin: Option<Rejoin>,
+    /// Per-message checks of the telemetry.
+    guard: TelemetryGuard,
+    /// The last accepted pose for the GPS-jump check: time (ms), (north, east) m, earth
+    /// velocity of the observer then (m/s). `None`: accept the next pose as it is.
+    jump_ref: Option<(u32, [f64; 2], [f64; 2])>,
 }
 
 /// Spawn-ready boat task body.
@@ -335,6 +364,9 @@ async fn boat_loop(
         last_step_ms: None,
         last_hold_cmd: None,
         rejoining: false,
+        rejoin: None,
+        guard: TelemetryGuard::default(),
+        jump_ref: None,
         pending: None,
         pending_since: None,
         last_setpoint_wall: None,
@@ -660,6 +692,13 @@ impl Boat {
             }
             Msg::GLOBAL_POSITION_INT(p) => {
                 self.check_reboot(p.time_boot_ms).await;
+                let values = check::check_global(p.lat, p.lon);
+                if !self
+                    .checked(Stream::GlobalPosition, p.time_boot_ms, values)
+                    .await
+                {
+                    return;
+                }
                 // 1e-7 deg is ~1 cm: too coarse for the paper's gains, so it is the fallback
                 // when LOCAL_POSITION_NED (float metres) or the EKF origin is missing.
                 let local_fresh = self
@@ -678,6 +717,13 @@ impl Boat {
             }
             Msg::LOCAL_POSITION_NED(p) => {
                 self.check_reboot(p.time_boot_ms).await;
+                let values = check::check_local(p.x, p.y);
+                if !self
+                    .checked(Stream::LocalPosition, p.time_boot_ms, values)
+                    .await
+                {
+                    return;
+                }
                 if let Some((o, _)) = self.ekf_origin_ned {
                     if self.last_local_wall.is_none() {
                         // Float metres from here on: GLOBAL_POSITION_INT only for display.
@@ -710,10 +756,71 @@ impl Boat {
             }
             Msg::ATTITUDE(a) => {
                 self.check_reboot(a.time_boot_ms).await;
+                let values = check::check_heading(a.yaw);
+                if !self.checked(Stream::Attitude, a.time_boot_ms, values).await {
+                    return;
+                }
                 self.attitude(a.time_boot_ms, f64::from(a.yaw)).await;
             }
             _ => {}
         }
+    }
+
+    /// Apply the telemetry checks' verdict on one sample; `true`: use it.
+    async fn checked(&mut self, stream: Stream, t_ms: u32, values: Result<(), Bad>) -> bool {
+        let action = self
+            .guard
+            .sample(stream, t_ms, values, self.ctx.safety.samples_to_hold);
+        self.snap.bad_samples = self.guard.bad_total;
+        match action {
+            Action::Use => true,
+            Action::Duplicate => false,
+            Action::Drop(bad) => {
+                debug!(
+                    "{stream:?} sample at {t_ms} ms dropped: {bad} ({} bad so far)",
+                    self.guard.bad_total
+                );
+                // Lockstep: a dropped pose must not stop the boat's clock (else the position
+                // timeout would fire before the bad samples are counted): the last command, as
+                // a real boat keeps applying it, or neutral.
+                // A held boat's clock is kept going by the wall-clock kick only.
+                if self.ctx.lockstep && !matches!(self.snap.phase, Phase::Held(_)) {
+                    match (self.snap.phase == Phase::Engaged, self.last_cmd.clone()) {
+                        (true, Some(cmd)) => self.send_setpoint(cmd).await,
+                        _ => self.send_neutral_sample().await,
+                    }
+                }
+                false
+            }
+            Action::Hold(bad) => {
+                self.bad_telemetry(&bad).await;
+                false
+            }
+        }
+    }
+
+    /// Hold for bad telemetry: STATUSTEXT `held: bad telemetry: KIND`, then the figures (a
+    /// STATUSTEXT holds 50 characters).
+    async fn bad_telemetry(&mut self, bad: &Bad) {
+        if matches!(self.snap.phase, Phase::Held(_)) {
+            // Already held: counted; a held boat's clock is kept going by the kick only.
+            debug!("bad telemetry while held: {bad}");
+            return;
+        }
+        warn!(
+            "bad telemetry: {bad} ({} bad samples so far)",
+            self.guard.bad_total
+        );
+        if !self.commandable() {
+            if self.ctx.lockstep {
+                self.send_neutral_sample().await;
+            }
+            return;
+        }
+        self.hold(HoldReason::BadTelemetry(bad.kind().to_owned()))
+            .await;
+        self.statustext(MavSeverity::MAV_SEVERITY_INFO, &bad.to_string())
+            .await;
     }
 
     async fn check_reboot(&mut self, t_ms: u32) {
@@ -735,6 +842,14 @@ impl Boat {
             self.att = None;
             self.pos_waiting = None;
             self.pending = None;
+            self.guard.reset();
+            self.jump_ref = None;
+            self.rejoin = None;
+            // Picked up again while the leader runs: a rejoin into the slot.
+            self.rejoining = self.started;
+            if self.started {
+                self.snap.stand_in = true;
+            }
             if !matches!(self.snap.phase, Phase::Held(_)) {
                 self.snap.phase = Phase::Connecting;
             }
@@ -784,10 +899,29 @@ impl Boat {
         if !eta.iter().all(|v| v.is_finite()) || self.last_meas_ms.is_some_and(|l| t_ms <= l) {
             return;
         }
+        // GPS jump: only against the prediction of a boat being driven (a held or idle boat
+        // may drift or be moved; on Engage the next pose is taken as it is).
+        if let (Some((t0, p0, v0)), Phase::Engaged) = (self.jump_ref, &self.snap.phase) {
+            let dt_s = f64::from(t_ms.saturating_sub(t0)) * 1e-3;
+            if let Err(bad) = check::check_jump(ned, p0, v0, dt_s, self.ctx.safety.max_jump_m) {
+                self.guard.bad_total += 1;
+                self.snap.bad_samples = self.guard.bad_total;
+                self.bad_telemetry(&bad).await;
+                return;
+            }
+        }
+        let vel = rotation(psi) * self.snap.nu_hat;
+        self.jump_ref = Some((t_ms, ned, [vel.x, vel.y]));
         self.last_meas_ms = Some(t_ms);
         self.last_pos_wall = Some(Instant::now());
         self.snap.eta = Some(eta);
         self.snap.time_boot_ms = t_ms;
+        self.snap.eta_leader_t_s = match self.last_step_ms {
+            Some(last) if self.started && self.controller.is_some() => {
+                Some(self.leader_t_s + (f64::from(t_ms) - last) * 1e-3)
+            }
+            _ => None,
+        };
 
         if let Phase::Held(HoldReason::Stale) = self.snap.phase {
             // Fresh positions again: rejoin with a new controller from here.
@@ -885,90 +1019,73 @@ impl Boat {
             }
         }
         self.pending = None;
-        // Neighbours: their latest pose and observer velocity (Eq. 47).
-        let mut neighbours = Vec::with_capacity(self.s.links.neighbours.len());
-        let mut missing = false;
-        for (j, w) in &self.s.links.neighbours {
-            let snap = self.ctx.snapshots[*j].borrow();
-            match snap.eta {
-                Some(eta_j) => neighbours.push(Neighbour {
-                    eta: eta_j,
-                    nu_hat: snap.nu_hat,
-                    mu: self.ctx.mus[*j],
-                    weight: *w,
-                }),
-                None => missing = true,
+        let t_now_ms = f64::from(t_ms);
+        let cold = self.controller.is_none();
+        if cold && self.rejoining {
+            // A cold start from the pose measured now. The mode handshake took time in which
+            // the others' leader time went on: take it up again at this moment, not when the
+            // positions came back.
+            if let Some(t) = self.fastest_other_leader_t() {
+                self.leader_t_s = self.leader_t_s.max(t);
             }
         }
-        if missing {
+        // One call per pose over the whole interval since the last one: the core interpolates
+        // the sampled inputs across it (docs/control-law.md, "Sampled measurements"). Extra
+        // calls on a held pose would feed it a pose that stands still: 20 ms poses with 5 ms
+        // updates track to 44 mm instead of 1.8 mm (bridge/tests/runtime_sampling.rs).
+        let dt_s = if cold {
+            0.0
+        } else {
+            let last = self.last_step_ms.unwrap_or(t_now_ms);
+            let dt_ms = t_now_ms - last;
+            if dt_ms <= 0.0 {
+                debug!("sample at {t_ms} ms already covered (stepped to {last} ms)");
+                return;
+            }
+            dt_ms * 1e-3
+        };
+        let leader_t_s = self.leader_t_s + dt_s;
+        let lt = (leader_t_s - self.ctx.start_delay_s).max(0.0);
+        let reference: Reference = self.ctx.leader.sample(lt);
+        let Some(mut neighbours) = self.neighbours(&reference, leader_t_s) else {
             self.send_neutral_sample().await;
             return;
-        }
-        let t_now_ms = f64::from(t_ms);
+        };
+        self.leader_t_s = leader_t_s;
+        self.last_step_ms = Some(t_now_ms);
         let Some(controller) = self.controller.as_mut() else {
-            if self.rejoining {
-                // A cold start from the pose measured now. The mode handshake took time in
-                // which the others' leader time went on: take it up again at this moment, not
-                // when the positions came back (else the boat rejoins behind its slot).
-                if let Some(t) = self.fastest_other_leader_t() {
-                    self.leader_t_s = self.leader_t_s.max(t);
-                }
-            }
             match Controller::new(self.s.params, self.s.links.clone(), self.s.mu, eta) {
                 Ok(c) => {
-                    if std::mem::take(&mut self.rejoining) {
-                        // The law exists only inside the barrier set: evaluate z1 once (a step
-                        // of dt = 0 integrates nothing) on a copy before driving the boat.
-                        let lt = (self.leader_t_s - self.ctx.start_delay_s).max(0.0);
-                        let reference = self.ctx.leader.sample(lt);
-                        let mut probe = c.clone();
-                        if let Err(ControlError::BarrierBroken { axis, z1, k_b }) =
-                            probe.step(&eta, &neighbours, &reference, 0.0)
-                        {
-                            // STATUSTEXT holds 50 characters: the figures go in a second one.
-                            let name = ["x", "y", "psi"].get(axis).copied().unwrap_or("?");
-                            self.hold(HoldReason::CannotRejoin(format!(
-                                "outside barrier on axis {name}"
-                            )))
-                            .await;
-                            self.statustext(
-                                MavSeverity::MAV_SEVERITY_INFO,
-                                &format!("|z1_{name}| = {:.3} >= k_b = {k_b}", z1.abs()),
-                            )
-                            .await;
-                            return;
-                        }
+                    if std::mem::take(&mut self.rejoining)
+                        && !self.start_return(&c, &eta, &neighbours, &reference).await
+                    {
+                        return;
                     }
                     self.controller = Some(c);
-                    self.last_step_ms = Some(t_now_ms);
                     self.send_neutral_sample().await;
                 }
                 Err(e) => self.hold(HoldReason::Controller(e.to_string())).await,
             }
             return;
         };
-        let last = self.last_step_ms.unwrap_or(t_now_ms);
-        let dt_ms = t_now_ms - last;
-        if dt_ms <= 0.0 {
-            debug!("sample at {t_ms} ms already covered (stepped to {last} ms)");
-            return;
-        }
-        // One call per pose over the whole interval since the last one: the core interpolates
-        // the sampled inputs across it (docs/control-law.md, "Sampled measurements"). Extra
-        // calls on a held pose would feed it a pose that stands still: 20 ms poses with 5 ms
-        // updates track to 44 mm instead of 1.8 mm (bridge/tests/runtime_sampling.rs).
-        let dt_s = dt_ms * 1e-3;
-        self.leader_t_s += dt_s;
-        self.last_step_ms = Some(t_now_ms);
-        let lt = (self.leader_t_s - self.ctx.start_delay_s).max(0.0);
-        let reference: Reference = self.ctx.leader.sample(lt);
-        let out = match controller.step(&eta, &neighbours, &reference, dt_s) {
+        // On the way back: the reference and the neighbours as shifted by d(t).
+        let seen = match &self.rejoin {
+            Some(rj) => rj.apply(self.leader_t_s, &reference, &mut neighbours),
+            None => reference,
+        };
+        let out = match controller.step(&eta, &neighbours, &seen, dt_s) {
             Ok(out) => out,
             Err(e) => {
                 self.hold(HoldReason::Controller(e.to_string())).await;
                 return;
             }
         };
+        // The last check before anything goes out: finite and inside the limits.
+        if let Err(e) = check::check_command(&out.tau, &self.s.params.tau_max, &out.alpha) {
+            self.hold(HoldReason::Controller(format!("command refused: {e}")))
+                .await;
+            return;
+        }
         let msg = output::command(
             self.s.profile,
             self.s.sysid,
@@ -983,10 +1100,21 @@ impl Boat {
         // Neighbours read this estimate (Eq. 47).
         self.snap.nu_hat = out.nu_hat;
         self.snap.tau = out.tau;
+        // Error against the real slot (not the shifted one the returning boat follows).
         let e = eta - reference.eta_d - self.s.mu;
         self.snap.tracking_error_m = e.xy().norm();
         self.snap.blf_ratio = out.blf_ratio;
         self.snap.steps += 1;
+        if self.rejoin.is_some_and(|rj| rj.done(self.leader_t_s)) {
+            self.rejoin = None;
+            self.snap.stand_in = false;
+            self.statustext(MavSeverity::MAV_SEVERITY_NOTICE, "rejoined formation")
+                .await;
+            info!(
+                "rejoined: tracking error {:.4} m",
+                self.snap.tracking_error_m
+            );
+        }
         if let Some(r) = &self.records {
             let _ = r.send(StateRecord {
                 boat: self.s.index,
@@ -997,6 +1125,92 @@ impl Boat {
                 out,
             });
         }
+    }
+
+    /// The neighbours' data for Eq. 45 and Eq. 47 at this boat's `reference`: a neighbour
+    /// being driven gives its latest pose and observer velocity; one held, lost or on its way
+    /// back gives its slot ([`slot_neighbour`]). `None` if one has never had a pose.
+    fn neighbours(&self, reference: &Reference, leader_t_s: f64) -> Option<Vec<Neighbour>> {
+        let mut neighbours = Vec::with_capacity(self.s.links.neighbours.len());
+        for (j, w) in &self.s.links.neighbours {
+            let snap = self.ctx.snapshots[*j].borrow();
+            let mu = self.ctx.mus[*j];
+            if snap.stand_in {
+                neighbours.push(slot_neighbour(reference, mu, *w));
+            } else {
+                let n = Neighbour {
+                    eta: snap.eta?,
+                    nu_hat: snap.nu_hat,
+                    mu,
+                    weight: *w,
+                };
+                // The neighbour's pose is of another instant (its own telemetry, up to a
+                // period apart): advance it to this sample's (docs/control-law.md,
+                // "Neighbours of another instant").
+                let age_s = snap
+                    .eta_leader_t_s
+                    .map_or(0.0, |t| (leader_t_s - t).clamp(-MAX_ALIGN_S, MAX_ALIGN_S));
+                neighbours.push(n.advanced(age_s));
+            }
+        }
+        Some(neighbours)
+    }
+
+    /// Start the return to the slot for the cold-started controller `c`: the shift d(0) that
+    /// puts z1 at zero, then z1 evaluated once (a step of dt = 0 on a copy) before the boat is
+    /// driven. `false` (and held, `cannot rejoin`) if even shifted the law refuses.
+    async fn start_return(
+        &mut self,
+        c: &Controller,
+        eta: &Vec3,
+        neighbours: &[Neighbour],
+        reference: &Reference,
+    ) -> bool {
+        let safety = self.ctx.safety;
+        let rj = Rejoin::new(
+            eta,
+            &self.s.mu,
+            self.s.links.leader_weight,
+            neighbours,
+            &reference.eta_d,
+            self.leader_t_s,
+            safety.rejoin_speed_mps,
+            safety.rejoin_yaw_rate_radps,
+        );
+        let mut seen_neigh = neighbours.to_vec();
+        let seen = match &rj {
+            Some(rj) => rj.apply(self.leader_t_s, reference, &mut seen_neigh),
+            None => *reference,
+        };
+        let mut probe = c.clone();
+        if let Err(ControlError::BarrierBroken { axis, z1, k_b }) =
+            probe.step(eta, &seen_neigh, &seen, 0.0)
+        {
+            // STATUSTEXT holds 50 characters: the figures go in a second one.
+            let name = ["x", "y", "psi"].get(axis).copied().unwrap_or("?");
+            self.hold(HoldReason::CannotRejoin(format!(
+                "outside barrier on axis {name}"
+            )))
+            .await;
+            self.statustext(
+                MavSeverity::MAV_SEVERITY_INFO,
+                &format!("|z1_{name}| = {:.3} >= k_b = {k_b}", z1.abs()),
+            )
+            .await;
+            return false;
+        }
+        if let Some(rj) = rj {
+            let text = format!(
+                "returning to slot: {:.2} m, {:.0} s",
+                rj.d0.xy().norm(),
+                rj.duration_s
+            );
+            info!("{text}: d0 = {:?}", rj.d0);
+            self.statustext(MavSeverity::MAV_SEVERITY_NOTICE, &text)
+                .await;
+        }
+        self.rejoin = rj;
+        true
     }
 
     /// Whether the bridge may command this boat: the operator engaged it and it passed the
@@ -1018,6 +1232,7 @@ impl Boat {
             HoldReason::Controller(e) => format!("held: controller: {e}"),
             HoldReason::Operator(e) => format!("held: {e}"),
             HoldReason::CannotRejoin(e) => format!("cannot rejoin: {e}"),
+            HoldReason::BadTelemetry(e) => format!("held: bad telemetry: {e}"),
         };
         if self.snap.phase != Phase::Held(reason.clone()) {
             self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, &text)
@@ -1028,6 +1243,9 @@ impl Boat {
         self.snap.driving_ready = false;
         self.snap.tau = Vec3::zeros();
         self.controller = None;
+        self.rejoin = None;
+        // Its neighbours carry on with its slot (docs/control-law.md, "A held neighbour").
+        self.snap.stand_in = self.started;
         self.send_neutral().await;
         self.send_mode(output::mode::HOLD).await;
         self.last_hold_cmd = Some(Instant::now());
@@ -1044,6 +1262,10 @@ impl Boat {
                         // Joining a swarm that already runs is a rejoin: the others' leader
                         // time, and the barrier check before the first force.
                         self.rejoining = self.started;
+                        self.snap.stand_in = self.started;
+                        self.rejoin = None;
+                        // The operator vouches for the pose it has now (a GPS jump).
+                        self.jump_ref = None;
                         self.controller = None;
                         self.last_step_ms = None;
                         self.last_mode_cmd = None;
@@ -1062,6 +1284,10 @@ impl Boat {
                     self.started = true;
                     self.leader_t_s = 0.0;
                     self.controller = None;
+                    self.rejoin = None;
+                    self.rejoining = false;
+                    // A boat held before the start stands in for its slot from the start on.
+                    self.snap.stand_in = matches!(self.snap.phase, Phase::Held(_));
                     self.last_step_ms = None;
                     self.publish();
                 }

@@ -20,8 +20,10 @@ use tracing::{debug, info, warn};
 use super::boat::{
     run_boat, BoatCmd, BoatContext, BoatSnapshot, Dest, HoldReason, Outgoing, Phase, StateRecord,
 };
+use super::latency::{frame_msgid, is_pose, is_setpoint, Latency};
 use super::route::{FrameKind, LinkId, LinkRole, Route, RouteTable};
 use super::settings::{OnBoatLost, RunSettings};
+use super::signing::{spawn_filter, unix_now_us, Rejections, Signer, SigningState};
 use super::stream::{run_serial_link, run_tcp_link};
 use super::tlog::Tlog;
 use super::wire::{char_array, encode, parse_datagram, Endpoint, Frame, Msg};
@@ -63,6 +65,10 @@ pub struct RunningBridge {
     pub local_addrs: Vec<SocketAddr>,
     /// Ground-station links' local addresses.
     pub gcs_addrs: Vec<SocketAddr>,
+    /// Pose-to-setpoint latency of the udpout links (`flotilla run --latency-report`).
+    pub latency: Arc<Latency>,
+    /// With a signing key: the receive check's state (its counters), shared by every link.
+    signing: Option<Arc<std::sync::Mutex<SigningState>>>,
     stop: Option<oneshot::Sender<()>>,
     done: tokio::task::JoinHandle<Result<(), BridgeError>>,
 }
@@ -99,6 +105,16 @@ impl RunningBridge {
     /// A sender that stops the bridge cleanly when fired.
     pub fn take_stop(&mut self) -> Option<oneshot::Sender<()>> {
         self.stop.take()
+    }
+
+    /// Frames dropped by the signing check so far, by reason (`None` without a key).
+    #[must_use]
+    pub fn signing_rejections(&self) -> Option<Rejections> {
+        self.signing.as_ref().map(|s| {
+            s.lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .rejections()
+        })
     }
 }
 
@@ -145,15 +161,26 @@ async fn run_link(
     target: Option<SocketAddr>,
     to_router: mpsc::Sender<Received>,
     mut outbound: mpsc::Receiver<Arc<Vec<u8>>>,
+    latency: Arc<Latency>,
 ) {
     let mut peers: HashMap<SocketAddr, Instant> = HashMap::new();
     let mut buf = vec![0u8; 65536];
+    // When the last pose datagram arrived, until its setpoint goes out (super::latency).
+    let mut pose_rx: Option<Instant> = None;
     loop {
         tokio::select! {
             r = sock.recv_from(&mut buf) => match r {
                 Ok((n, from)) => {
-                    peers.insert(from, Instant::now());
+                    let now = Instant::now();
+                    // udpout sends to its fixed target: no peer map to keep (one insert per
+                    // datagram saved at scale).
+                    if target.is_none() {
+                        peers.insert(from, now);
+                    }
                     let frames = parse_datagram(&buf[..n]);
+                    if frames.iter().any(|f| is_pose(f.msgid)) {
+                        pose_rx = Some(now);
+                    }
                     if !frames.is_empty() && to_router.send(Received { link: id, frames }).await.is_err() {
                         break;
                     }
@@ -166,6 +193,11 @@ async fn run_link(
                 if let Some(t) = target {
                     if let Err(e) = sock.send_to(&bytes, t).await {
                         debug!(link = id, "send to {t}: {e}");
+                    }
+                    if frame_msgid(&bytes).is_some_and(is_setpoint) {
+                        if let Some(t0) = pose_rx.take() {
+                            latency.record(t0.elapsed());
+                        }
                     }
                 } else {
                     let now = Instant::now();
@@ -211,6 +243,8 @@ struct Router {
     tlog: Option<Tlog>,
     bridge_sysid: u8,
     seq: u8,
+    /// With a signing key: signs every frame the bridge makes, once per link.
+    signer: Option<Signer>,
     /// Last forward to the ground stations of each high-rate (sysid, msgid).
     gcs_decimate: HashMap<(u8, u32), Instant>,
 }
@@ -281,6 +315,10 @@ impl Router {
     }
 
     fn outgoing(&mut self, o: &Outgoing) {
+        if self.signer.is_some() {
+            self.outgoing_signed(o);
+            return;
+        }
         let bytes = Arc::new(encode(self.bridge_sysid, BRIDGE_COMPID, self.seq, &o.msg));
         self.seq = self.seq.wrapping_add(1);
         self.log(&bytes);
@@ -290,6 +328,40 @@ impl Router {
             Dest::All => (0..self.links.len()).collect(),
         };
         self.send_links(&links, &bytes);
+    }
+}
+
+impl Router {
+    /// [`Router::outgoing`] with a key: one signed copy per link, its index (mod 256) the
+    /// signature's link id; the `.tlog` gets the first copy.
+    fn outgoing_signed(&mut self, o: &Outgoing) {
+        let Some(mut signer) = self.signer.take() else {
+            return;
+        };
+        let seq = self.seq;
+        self.seq = self.seq.wrapping_add(1);
+        let links = match o.dest {
+            Dest::Link(l) => vec![l],
+            Dest::Gcs => self.table.links(LinkRole::Gcs),
+            Dest::All => (0..self.links.len()).collect(),
+        };
+        let now_us = unix_now_us();
+        for (k, l) in links.into_iter().enumerate() {
+            let link_id = (l % 256) as u8;
+            let bytes = Arc::new(signer.encode(
+                self.bridge_sysid,
+                BRIDGE_COMPID,
+                seq,
+                link_id,
+                &o.msg,
+                now_us,
+            ));
+            if k == 0 {
+                self.log(&bytes);
+            }
+            self.send_links(&[l], &bytes);
+        }
+        self.signer = Some(signer);
     }
 }
 
@@ -307,7 +379,13 @@ pub async fn start(
     // Links: one per distinct boat endpoint, then the ground stations.
     let mut endpoints: Vec<Endpoint> = Vec::new();
     let mut boat_link = Vec::with_capacity(n);
+    // Distributed mode (super::peer): only this instance's boat has a link of its own.
+    let local_boat = settings.distributed.as_ref().map(|d| d.boat);
     for b in &settings.boats {
+        if local_boat.is_some_and(|k| k != b.index) {
+            boat_link.push(0);
+            continue;
+        }
         let id = match endpoints.iter().position(|e| *e == b.endpoint) {
             Some(id) => id,
             None => {
@@ -346,13 +424,33 @@ pub async fn start(
         local_addrs.push(local);
         sockets.push(io);
     }
+    let signing = settings
+        .signing_key
+        .clone()
+        .map(|k| Arc::new(std::sync::Mutex::new(SigningState::new(k))));
+    let latency = Arc::new(Latency::default());
     let mut link_tasks = Vec::new();
     for (id, io) in sockets.into_iter().enumerate() {
         let (tx, rx) = mpsc::channel(4096);
         link_txs.push(tx);
-        let to_router = rx_tx.clone();
+        // With a key, every link's frames pass the signing check on their way to the router.
+        let to_router = match &signing {
+            Some(s) => {
+                let (tx, task) = spawn_filter(id, Arc::clone(s), rx_tx.clone());
+                link_tasks.push(AbortOnDrop(task));
+                tx
+            }
+            None => rx_tx.clone(),
+        };
         link_tasks.push(AbortOnDrop(match io {
-            LinkIo::Udp(sock, target) => tokio::spawn(run_link(id, sock, target, to_router, rx)),
+            LinkIo::Udp(sock, target) => tokio::spawn(run_link(
+                id,
+                sock,
+                target,
+                to_router,
+                rx,
+                Arc::clone(&latency),
+            )),
             LinkIo::Tcp(addr) => tokio::spawn(run_tcp_link(id, addr, to_router, rx)),
             LinkIo::Serial { path, baud } => {
                 tokio::spawn(run_serial_link(id, path, baud, to_router, rx))
@@ -395,14 +493,22 @@ pub async fn start(
         lockstep: settings.lockstep,
         published: Arc::new(tokio::sync::Notify::new()),
         set_params: settings.set_params.clone(),
+        safety: settings.safety,
     };
     let mut boat_frame_txs = Vec::new();
     let mut boat_cmd_txs = Vec::new();
     let mut boat_tasks = Vec::new();
+    let mut remote_snap_txs = Vec::new();
     for (b, snap_tx) in settings.boats.iter().zip(snap_txs) {
         let (ftx, frx) = mpsc::channel(4096);
         let (ctx_tx, crx) = mpsc::channel(64);
         boat_frame_txs.push(ftx);
+        if local_boat.is_some_and(|k| k != b.index) {
+            // Another instance's boat: its snapshot is written by the peer task.
+            remote_snap_txs.push(Some(snap_tx));
+            continue;
+        }
+        remote_snap_txs.push(None);
         boat_cmd_txs.push(ctx_tx);
         boat_tasks.push(AbortOnDrop(tokio::spawn(run_boat(
             b.clone(),
@@ -416,17 +522,47 @@ pub async fn start(
         ))));
     }
     drop(csv_tx);
+    let (peer_task, peer_start) = match &settings.distributed {
+        Some(d) => {
+            let (start_tx, start_rx) = mpsc::channel(8);
+            let io = super::peer::PeerIo {
+                local: snapshots[d.boat].clone(),
+                local_cmd: boat_cmd_txs[0].clone(),
+                remote: remote_snap_txs,
+                start_req: start_rx,
+            };
+            let sysids = settings.boats.iter().map(|b| b.sysid).collect();
+            let hears = settings.boats[d.boat]
+                .links
+                .neighbours
+                .iter()
+                .map(|(j, _)| *j);
+            let task = super::peer::spawn(d.clone(), sysids, hears.collect(), io)
+                .await
+                .map_err(|source| BridgeError::Bind {
+                    endpoint: format!("udpout:{} ([distributed] link)", d.link),
+                    source,
+                })?;
+            (Some(AbortOnDrop(task)), Some(start_tx))
+        }
+        None => (None, None),
+    };
 
     let (bridge_cmd_tx, mut bridge_cmd_rx) = mpsc::channel::<Frame>(256);
-    let sysids: Vec<u8> = settings.boats.iter().map(|b| b.sysid).collect();
+    let boat_keys: Vec<(LinkId, u8)> = settings
+        .boats
+        .iter()
+        .map(|b| (boat_link[b.index], b.sysid))
+        .collect();
     let mut router = Router {
-        table: RouteTable::new(roles, &sysids, settings.bridge_sysid),
+        table: RouteTable::new(roles, &boat_keys, settings.bridge_sysid),
         links: link_txs,
         boats: boat_frame_txs,
         bridge_cmds: bridge_cmd_tx,
         tlog,
         bridge_sysid: settings.bridge_sysid,
         seq: 0,
+        signer: settings.signing_key.clone().map(Signer::new),
         gcs_decimate: HashMap::new(),
     };
     let router_task = tokio::spawn(async move {
@@ -466,6 +602,9 @@ pub async fn start(
         engaged: false,
         started: false,
         stop_held: false,
+        peer_start,
+        signing: signing.clone(),
+        sig_reported: 0,
     };
     let done = tokio::spawn(async move {
         let mut coord = coord;
@@ -473,6 +612,7 @@ pub async fn start(
         coord.shutdown().await;
         drop(coord);
         drop(boat_tasks);
+        drop(peer_task);
         let _ = router_task.await;
         drop(link_tasks);
         if let Some(t) = csv_task {
@@ -484,8 +624,10 @@ pub async fn start(
         snapshots: snaps,
         local_addrs,
         gcs_addrs,
+        signing,
         stop: Some(stop_tx),
         done,
+        latency,
     })
 }
 
@@ -569,6 +711,13 @@ struct Coordinator {
     engaged: bool,
     started: bool,
     stop_held: bool,
+    /// Distributed mode: the start goes to the peer task, which agrees on a common start time
+    /// with the other instances and starts this boat then.
+    peer_start: Option<mpsc::Sender<super::peer::PeerReq>>,
+    /// The signing check's state, for its counters.
+    signing: Option<Arc<std::sync::Mutex<SigningState>>>,
+    /// Rejections already reported in a STATUSTEXT.
+    sig_reported: u64,
 }
 
 impl Coordinator {
@@ -611,6 +760,9 @@ impl Coordinator {
     async fn engage(&mut self) {
         self.engaged = true;
         self.stop_held = false;
+        if let Some(p) = &self.peer_start {
+            let _ = p.try_send(super::peer::PeerReq::Engage); // every instance's boat
+        }
         self.statustext(
             MavSeverity::MAV_SEVERITY_NOTICE,
             "flotilla: engaging every boat",
@@ -656,6 +808,49 @@ impl Coordinator {
         }
     }
 
+    /// With a key: the signing counters as NAMED_VALUE_FLOAT (`sig_rej` the total, `sig_uns`
+    /// unsigned, `sig_bad` bad signature, `sig_rpl` replay, `sig_old` stale or table full),
+    /// and a STATUSTEXT warning when the total has grown since the last one.
+    async fn signing_report(&mut self) {
+        let Some(s) = &self.signing else {
+            return;
+        };
+        let r = s
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .rejections();
+        for (name, v) in [
+            ("sig_rej", r.total()),
+            ("sig_uns", r.unsigned),
+            ("sig_bad", r.bad_signature),
+            ("sig_rpl", r.replay),
+            ("sig_old", r.stale + r.too_many_streams),
+        ] {
+            self.send(
+                Dest::Gcs,
+                Msg::NAMED_VALUE_FLOAT(NAMED_VALUE_FLOAT_DATA {
+                    time_boot_ms: 0,
+                    value: v as f32,
+                    name: char_array(name),
+                }),
+            )
+            .await;
+        }
+        if r.total() > self.sig_reported {
+            self.sig_reported = r.total();
+            let text = format!("flotilla: signing dropped {}", r.total());
+            warn!("signing: dropped {r}");
+            self.send(
+                Dest::Gcs,
+                Msg::STATUSTEXT(STATUSTEXT_DATA {
+                    severity: MavSeverity::MAV_SEVERITY_WARNING,
+                    text: char_array(&text),
+                }),
+            )
+            .await;
+        }
+    }
+
     /// A command addressed to the bridge: ARM_DISARM 1 engages every boat and starts the
     /// leader, 0 holds every boat; MISSION_START starts the leader.
     async fn bridge_command(&mut self, f: &Frame) {
@@ -668,6 +863,9 @@ impl Coordinator {
                 MavResult::MAV_RESULT_ACCEPTED
             }
             MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
+                if let Some(p) = &self.peer_start {
+                    let _ = p.try_send(super::peer::PeerReq::Hold); // every instance's boat
+                }
                 self.hold_all("held by the ground station").await;
                 MavResult::MAV_RESULT_ACCEPTED
             }
@@ -690,6 +888,15 @@ impl Coordinator {
     async fn start(&mut self) {
         if !self.started {
             self.started = true;
+            if let Some(p) = &self.peer_start {
+                let _ = p.try_send(super::peer::PeerReq::Start);
+                self.statustext(
+                    MavSeverity::MAV_SEVERITY_NOTICE,
+                    "flotilla: start sent to every instance",
+                )
+                .await;
+                return;
+            }
             self.statustext(MavSeverity::MAV_SEVERITY_NOTICE, "flotilla: leader started")
                 .await;
             for c in &self.cmds {
@@ -711,7 +918,10 @@ impl Coordinator {
             tokio::select! {
                 _ = &mut *stop => return Ok(()),
                 _ = hb.tick() => self.heartbeat().await,
-                _ = nv.tick() => self.named_values().await,
+                _ = nv.tick() => {
+                    self.named_values().await;
+                    self.signing_report().await;
+                }
                 f = bridge_cmds.recv() => if let Some(f) = f { self.bridge_command(&f).await },
                 _ = poll.tick() => {
                     let snaps: Vec<BoatSnapshot> = self.snaps.iter().map(|s| s.borrow().clone()).collect();
@@ -722,7 +932,7 @@ impl Coordinator {
                     if self.engaged && !self.started && snaps.iter().all(|s| s.driving_ready) {
                         self.start().await;
                     }
-                    let held = snaps.iter().position(|s| matches!(s.phase, Phase::Held(HoldReason::Stale | HoldReason::Controller(_) | HoldReason::CannotRejoin(_))));
+                    let held = snaps.iter().position(|s| matches!(s.phase, Phase::Held(HoldReason::Stale | HoldReason::Controller(_) | HoldReason::CannotRejoin(_) | HoldReason::BadTelemetry(_))));
                     if let Some(h) = held {
                         if self.s.on_boat_lost == OnBoatLost::Stop && !self.stop_held {
                             self.stop_held = true;
@@ -730,7 +940,10 @@ impl Coordinator {
                         }
                     }
                     if let Some(limit) = self.s.stop_after_s {
-                        if snaps.iter().all(|s| s.leader_t_s.is_some_and(|t| t >= limit)) {
+                        // Distributed mode: this instance's boat only (another may be gone).
+                        let local = self.s.distributed.as_ref().map(|d| d.boat);
+                        let mine = snaps.iter().enumerate().filter(|(i, _)| local.is_none_or(|k| k == *i));
+                        if mine.map(|(_, s)| s).all(|s| s.leader_t_s.is_some_and(|t| t >= limit)) {
                             return Ok(());
                         }
                     }

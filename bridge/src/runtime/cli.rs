@@ -38,6 +38,28 @@ pub struct RunArgs {
     /// checks then run on the values the boat reports back.
     #[arg(long, value_parser = parse_param)]
     pub set_param: Vec<(String, f32)>,
+    /// MAVLink 2 signing key file (32 raw bytes or 64 hex digits; overrides [bridge]
+    /// signing_key_file). With a key every frame the bridge sends is signed, and every frame
+    /// from a boat or a ground station must be signed with it and newer than the last of its
+    /// stream, else it is dropped and counted (NAMED_VALUE_FLOAT sig_*). Never logged.
+    #[arg(long, value_name = "FILE")]
+    pub signing_key: Option<PathBuf>,
+    /// Distributed mode: drive only this boat (1-based, its `[[boat]]` table) and exchange
+    /// state with the other boats' instances over the config's `[distributed] link`
+    /// (docs/distributed.md).
+    #[arg(long, value_name = "K")]
+    pub boat: Option<usize>,
+    /// Distributed mode, tests only: shift this instance's clock by this many ms (the TIMESYNC
+    /// offset estimate must absorb it).
+    #[arg(long, hide = true, default_value_t = 0)]
+    pub clock_offset_ms: i64,
+    /// At exit, write the pose-to-setpoint latency measured inside the bridge (JSON: p50, p99,
+    /// max and the histogram; docs/performance.md). SIGUSR1 clears it (a window starts).
+    #[arg(long, value_name = "FILE")]
+    pub latency_report: Option<PathBuf>,
+    /// Runtime worker threads (default: one per core); 1 runs every task on one thread.
+    #[arg(long)]
+    pub threads: Option<usize>,
     /// More log output (-v info per event, -vv debug); RUST_LOG overrides.
     #[arg(short, long, action = clap::ArgAction::Count)]
     pub verbose: u8,
@@ -66,6 +88,11 @@ pub struct DemoArgs {
     /// Also open a ground-station port (e.g. udpin:127.0.0.1:14550) to watch it live.
     #[arg(long)]
     pub gcs: Vec<String>,
+    /// Sign the whole demo with this MAVLink 2 key file (32 raw bytes or 64 hex digits): the
+    /// simulator gets `--signing-key FILE`, the bridge the same key, and both drop what is not
+    /// signed with it. A ground station (--gcs) must then sign too.
+    #[arg(long, value_name = "FILE")]
+    pub signing_key: Option<PathBuf>,
     /// More log output (-v, -vv); RUST_LOG overrides.
     #[arg(short, long, action = clap::ArgAction::Count)]
     pub verbose: u8,
@@ -160,7 +187,9 @@ pub fn settings_from_config(cfg: &Config) -> Result<RunSettings, SettingsError> 
         let key = |k: &str| format!("boat[{}].{k}", i + 1);
         let sysid = match b.sysid {
             Some(s) => {
-                if let Some(j) = seen.insert(s, i) {
+                // Distinct per endpoint (link): the router keys boats by (link, sysid), so
+                // boats on different links may share an id (scale swarms past 8-bit ids).
+                if let Some(j) = seen.insert((b.endpoint.clone(), s), i) {
                     bad(key("sysid"), format!("{s} is also boat[{}]'s", j + 1));
                 }
                 if s == br.sysid {
@@ -251,6 +280,15 @@ pub fn settings_from_config(cfg: &Config) -> Result<RunSettings, SettingsError> 
         lockstep: false,
         set_params: Vec::new(),
         stop_after_s: None,
+        safety: super::telemetry_check::BoatSafety {
+            max_jump_m: br.max_position_jump_m,
+            samples_to_hold: br.bad_samples_to_hold,
+            rejoin_speed_mps: br.rejoin_speed_mps,
+            rejoin_yaw_rate_radps: br.rejoin_yaw_rate_radps,
+        },
+        distributed: None,
+        // Loaded by `run` (flag or `[bridge] signing_key_file`), never from the config text.
+        signing_key: None,
     })
 }
 
@@ -271,12 +309,57 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     settings.stop_after_s = args.stop_after_s;
     settings.set_params = args.set_param;
     settings.lockstep = args.lockstep;
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("tokio runtime")?;
+    let latency_report = args.latency_report;
+    if let Some(k) = args.boat {
+        settings.distributed = Some(
+            super::peer::distributed_settings(&cfg, k)
+                .map(|mut d| {
+                    d.clock_offset_us = args.clock_offset_ms * 1000;
+                    d
+                })
+                .map_err(|e| anyhow::anyhow!("{e}"))?,
+        );
+    }
+    // The flag wins over the config; a bad key stops here, before any socket is opened.
+    let key_file = args.signing_key.or_else(|| {
+        cfg.bridge
+            .as_ref()
+            .and_then(|b| b.signing_key_file.as_ref().map(PathBuf::from))
+    });
+    if let Some(path) = key_file {
+        settings.signing_key = Some(super::signing::SigningKey::load(&path)?);
+        tracing::info!("signing: key from {}", path.display());
+    }
+    // One thread: every task hop (link -> router -> boat -> router -> link) stays on one core
+    // without cross-thread wake-ups (docs/performance.md, "At scale").
+    let rt = match args.threads {
+        Some(1) => tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build(),
+        Some(n) => tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(n.max(1))
+            .enable_all()
+            .build(),
+        None => tokio::runtime::Builder::new_multi_thread()
+            .enable_all()
+            .build(),
+    }
+    .context("tokio runtime")?;
     rt.block_on(async move {
         let mut bridge = super::bridge::start(settings, None).await?;
+        #[cfg(unix)]
+        if latency_report.is_some() {
+            // SIGUSR1 starts the measurement window (tests/scale/measure.sh).
+            let latency = std::sync::Arc::clone(&bridge.latency);
+            let mut usr1 =
+                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::user_defined1())
+                    .context("SIGUSR1 handler")?;
+            tokio::spawn(async move {
+                while usr1.recv().await.is_some() {
+                    latency.reset();
+                }
+            });
+        }
         for (i, a) in bridge.local_addrs.iter().enumerate() {
             tracing::info!("link {i} on {a}");
         }
@@ -292,6 +375,10 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
                 if let Some(s) = stop { let _ = s.send(()); }
                 bridge.wait().await?;
             }
+        }
+        if let Some(path) = &latency_report {
+            std::fs::write(path, bridge.latency.report_json())
+                .with_context(|| format!("--latency-report {}", path.display()))?;
         }
         anyhow::Ok(())
     })?;

@@ -225,7 +225,12 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<()> {
     let duration_s = args.duration_s.unwrap_or(cfg.scenario.duration_s);
 
     let step_ms = period_ms.round() as u64;
-    let sim_args: Vec<String> = match args.speedup {
+    // One key for the simulator and the bridge; a bad file stops the demo before it starts.
+    let signing_key = match &args.signing_key {
+        Some(p) => Some(super::signing::SigningKey::load(p)?),
+        None => None,
+    };
+    let mut sim_args: Vec<String> = match args.speedup {
         Some(k) => vec!["--speedup".into(), k.to_string()],
         None => vec![
             "--lockstep".into(),
@@ -233,6 +238,10 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<()> {
             step_ms.to_string(),
         ],
     };
+    if let Some(p) = &args.signing_key {
+        sim_args.push("--signing-key".into());
+        sim_args.push(p.display().to_string());
+    }
     let sim = spawn_sim(&sim_binary(), args.boats, &sim_cfg_path, &sim_args)?;
     for (b, a) in cfg.boats.iter_mut().zip(&sim.addrs) {
         b.endpoint = Some(format!("udpout:{a}"));
@@ -249,6 +258,7 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<()> {
     settings.set_params = vec![("MOT_SLEWRATE".to_owned(), 0.0)];
     settings.stop_after_s = Some(duration_s);
     settings.tlog = Some(args.out.join("demo.tlog"));
+    settings.signing_key = signing_key;
     // trajectory.csv (written below) holds the same states; `flotilla run --states-csv` is
     // the live equivalent.
     let step_s = 1.0 / settings.telemetry_rate_hz;
@@ -307,6 +317,9 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<()> {
             let _ = s.send(());
         }
         bridge.wait().await?;
+        if let Some(r) = bridge.signing_rejections() {
+            println!("demo: signing on; frames dropped by the bridge's check: {r}");
+        }
         while let Ok(r) = rx.try_recv() {
             per_boat[r.boat].push(r);
         }

@@ -5,6 +5,10 @@
 //! station; a ground station's frame addressed to a boat goes to the links where that boat was
 //! seen, a broadcast goes to every other link, one addressed to the bridge stays local; nothing
 //! is ever sent back on the link it came from.
+//!
+//! Boats are keyed by (link, system id): MAVLink system ids are 8-bit, so a swarm of more than
+//! about 250 boats reuses them on different links (one radio or network per group of boats, ids
+//! unique within each; docs/performance.md, "System ids").
 
 use std::collections::{BTreeSet, HashMap};
 
@@ -48,22 +52,20 @@ pub enum Route {
 #[derive(Debug, Clone)]
 pub struct RouteTable {
     roles: Vec<LinkRole>,
-    boat_by_sysid: HashMap<u8, usize>,
+    boat_by_key: HashMap<(LinkId, u8), usize>,
+    boat_sysids: BTreeSet<u8>,
     bridge_sysid: u8,
     seen: HashMap<u8, BTreeSet<LinkId>>,
 }
 
 impl RouteTable {
-    /// `roles[link]` for every link; `boat_sysids[boat]` the boats' system ids.
+    /// `roles[link]` for every link; `boats[boat]` the boats' (link, system id).
     #[must_use]
-    pub fn new(roles: Vec<LinkRole>, boat_sysids: &[u8], bridge_sysid: u8) -> Self {
+    pub fn new(roles: Vec<LinkRole>, boats: &[(LinkId, u8)], bridge_sysid: u8) -> Self {
         Self {
             roles,
-            boat_by_sysid: boat_sysids
-                .iter()
-                .enumerate()
-                .map(|(i, s)| (*s, i))
-                .collect(),
+            boat_by_key: boats.iter().enumerate().map(|(i, k)| (*k, i)).collect(),
+            boat_sysids: boats.iter().map(|k| k.1).collect(),
             bridge_sysid,
             seen: HashMap::new(),
         }
@@ -115,7 +117,7 @@ impl RouteTable {
         match role {
             LinkRole::Boat => {
                 let forward = others(LinkRole::Gcs);
-                match self.boat_by_sysid.get(&src_sysid) {
+                match self.boat_by_key.get(&(from, src_sysid)) {
                     Some(boat) => Route::Boat {
                         boat: *boat,
                         forward,
@@ -129,7 +131,7 @@ impl RouteTable {
                 if target_sys == self.bridge_sysid {
                     return Route::Bridge { forward: vec![] };
                 }
-                let to_boat = target_sys == 0 || self.boat_by_sysid.contains_key(&target_sys);
+                let to_boat = target_sys == 0 || self.boat_sysids.contains(&target_sys);
                 if kind == FrameKind::StreamRate && to_boat {
                     return Route::Drop;
                 }
@@ -167,7 +169,7 @@ mod tests {
                 LinkRole::Gcs,
                 LinkRole::Gcs,
             ],
-            &[1, 2, 3],
+            &[(0, 1), (1, 2), (2, 3)],
             200,
         );
         t.learn(0, 1);
@@ -249,6 +251,21 @@ mod tests {
                 forward: vec![3, 4]
             }
         );
+    }
+
+    /// Scale swarms reuse system ids on different links: the link tells the boats apart.
+    #[test]
+    fn same_sysid_on_two_links_is_two_boats() {
+        let t = RouteTable::new(vec![LinkRole::Boat, LinkRole::Boat], &[(0, 7), (1, 7)], 250);
+        for (link, boat) in [(0, 0), (1, 1)] {
+            assert_eq!(
+                t.route(link, 7, 1, None, FrameKind::Other),
+                Route::Boat {
+                    boat,
+                    forward: vec![]
+                }
+            );
+        }
     }
 
     #[test]

@@ -11,7 +11,7 @@ use crate::control::{BoatLinks, ControllerParams, ReferencePath, Vec3};
 /// What the other boats do when one is held by a failsafe.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum OnBoatLost {
-    /// The others carry on per the graph (the held boat's neighbours see it stopped).
+    /// The others carry on per the graph (the held boat's neighbours use its slot).
     Continue,
     /// Every boat is held.
     Stop,
@@ -75,6 +75,42 @@ pub struct RunSettings {
     pub set_params: Vec<(String, f32)>,
     /// Stop by itself once the leader's time passes this (vehicle time).
     pub stop_after_s: Option<f64>,
+    /// Telemetry checks and rejoin limits (`[bridge] max_position_jump_m`,
+    /// `bad_samples_to_hold`, `rejoin_speed_mps`, `rejoin_yaw_rate_radps`).
+    pub safety: super::telemetry_check::BoatSafety,
+    /// Distributed mode (`flotilla run --boat K`): this instance drives boat K only and
+    /// exchanges state with the other instances ([`super::peer`], docs/distributed.md).
+    pub distributed: Option<DistributedSettings>,
+    /// MAVLink 2 signing key: when set, every frame sent is signed and every frame received
+    /// on any link must be signed with it ([`super::signing`]).
+    pub signing_key: Option<super::signing::SigningKey>,
+}
+
+/// What a boat does with a neighbour whose data is older than `neighbour_max_age_s`
+/// (docs/control-law.md, "Stale neighbours").
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StaleNeighbour {
+    /// Keep its last pose and nu_hat, and move the pose on with them over the data's age.
+    Extrapolate,
+    /// Treat it as lost: hold this boat.
+    Stop,
+}
+
+/// `[distributed]` plus `--boat K`.
+#[derive(Debug, Clone)]
+pub struct DistributedSettings {
+    /// 0-based index of the boat this instance drives.
+    pub boat: usize,
+    /// The shared link (a hub, `udpout:HOST:PORT`).
+    pub link: std::net::SocketAddr,
+    /// Neighbour data older than this (s, by its common-time stamp) is stale.
+    pub neighbour_max_age_s: f64,
+    /// What to do with a stale neighbour.
+    pub stale_neighbour: StaleNeighbour,
+    /// Start time = start command + this (s).
+    pub start_lead_s: f64,
+    /// Added to this instance's clock (us): tests of the TIMESYNC offset estimate only.
+    pub clock_offset_us: i64,
 }
 
 /// One problem with the run-only part of a config.

@@ -1,0 +1,222 @@
+//! A held boat and its return to the slot, in process (docs/control-law.md, "A held neighbour"
+//! and "Return to slot"): the paper's six boats on the Cybership II plant at 1 ms, poses every
+//! 20 ms and one law call per pose (as the bridge runs it). Boat 3 is held (zero force) for
+//! 40 s from t = 20 s while the leader moves on, and its neighbour (boat 4) uses its slot; it
+//! then comes back with a cold-started controller that follows its slot shifted by d(t)
+//! ([`flotilla::runtime::rejoin::Rejoin`]), and is a normal member again once d = 0.
+
+use flotilla::config::Config;
+use flotilla::control::{ControlError, Controller, Neighbour, Vec3};
+use flotilla::runtime::rejoin::{slot_neighbour, Rejoin};
+use flotilla::runtime::telemetry_check::BoatSafety;
+use flotilla_sim::physics::{Vessel, VesselState};
+
+/// Figures of one run.
+#[derive(Debug)]
+struct Figures {
+    /// Max blf ratio over every law call of every boat (the held boat: only while driven).
+    blf_max: f64,
+    /// The same from the hold on (the initial transient left out).
+    blf_from_hold_max: f64,
+    /// The un-shifted cold start at the return: the barrier it breaks, if it does.
+    unshifted: Option<(usize, f64)>,
+    /// |d0| (m) and the length of the return (s).
+    d0_m: f64,
+    duration_s: f64,
+    /// Boat 3's position error 30 s after its return, and its max from then on.
+    err_at_30_s: f64,
+    err_after_30_s: f64,
+    /// Max error of every boat over the last 20 s.
+    err_end: f64,
+}
+
+const HELD: usize = 2;
+
+fn run(hold_from_s: f64, hold_s: f64, duration_s: f64) -> Figures {
+    let cfg = Config::paper();
+    let sp = cfg.swarm_params();
+    let n = cfg.boats.len();
+    let wrap = |e: Vec3| {
+        Vec3::new(
+            e.x,
+            e.y,
+            (e.z + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI,
+        )
+    };
+    let mut vessels: Vec<Vessel> = (0..n)
+        .map(|i| {
+            Vessel::new(
+                cfg.vessel_params(i),
+                VesselState {
+                    eta: cfg.boats[i].initial.unwrap(),
+                    nu: Vec3::zeros(),
+                },
+            )
+        })
+        .collect();
+    let mu: Vec<Vec3> = sp.boats.iter().map(|b| b.mu).collect();
+    let mut meas: Vec<Vec3> = vessels.iter().map(|v| wrap(v.state().eta)).collect();
+    let mut ctrl: Vec<Option<Controller>> = (0..n)
+        .map(|i| {
+            Some(
+                Controller::new(
+                    sp.boats[i].params,
+                    sp.graph.links(i).clone(),
+                    mu[i],
+                    meas[i],
+                )
+                .unwrap(),
+            )
+        })
+        .collect();
+    let mut nu_hat = vec![Vec3::zeros(); n];
+    let mut stand_in = vec![false; n];
+    let mut tau = vec![Vec3::zeros(); n];
+    let mut rejoin: Option<Rejoin> = None;
+    let safety = BoatSafety::default();
+    let mut f = Figures {
+        blf_max: 0.0,
+        blf_from_hold_max: 0.0,
+        unshifted: None,
+        d0_m: 0.0,
+        duration_s: 0.0,
+        err_at_30_s: f64::NAN,
+        err_after_30_s: 0.0,
+        err_end: 0.0,
+    };
+    let back_s = hold_from_s + hold_s;
+    let pose_ms = 20;
+    let steps = (duration_s * 1000.0) as u64;
+    for k in 0..steps {
+        let t = k as f64 * 1e-3;
+        if k % pose_ms == 0 && k > 0 {
+            meas = vessels
+                .iter()
+                .map(|v| {
+                    let e = wrap(v.state().eta);
+                    Vec3::new(e.x, e.y, f64::from(e.z as f32))
+                })
+                .collect();
+            let r = cfg.leader.sample(t);
+            if (t - hold_from_s).abs() < 1e-9 {
+                // Boat 3 held: no force, its neighbours use its slot.
+                ctrl[HELD] = None;
+                stand_in[HELD] = true;
+                tau[HELD] = Vec3::zeros();
+                nu_hat[HELD] = Vec3::zeros();
+            }
+            let neighbours = |i: usize| -> Vec<Neighbour> {
+                sp.graph
+                    .links(i)
+                    .neighbours
+                    .iter()
+                    .map(|&(j, w)| {
+                        if stand_in[j] {
+                            slot_neighbour(&r, mu[j], w)
+                        } else {
+                            Neighbour {
+                                eta: meas[j],
+                                nu_hat: nu_hat[j],
+                                mu: mu[j],
+                                weight: w,
+                            }
+                        }
+                    })
+                    .collect()
+            };
+            if (t - back_s).abs() < 1e-9 {
+                let links = sp.graph.links(HELD).clone();
+                let c = Controller::new(sp.boats[HELD].params, links.clone(), mu[HELD], meas[HELD])
+                    .unwrap();
+                let neigh = neighbours(HELD);
+                if let Err(ControlError::BarrierBroken { axis, z1, .. }) =
+                    c.clone().step(&meas[HELD], &neigh, &r, 0.0)
+                {
+                    f.unshifted = Some((axis, z1));
+                }
+                let rj = Rejoin::new(
+                    &meas[HELD],
+                    &mu[HELD],
+                    links.leader_weight,
+                    &neigh,
+                    &r.eta_d,
+                    t,
+                    safety.rejoin_speed_mps,
+                    safety.rejoin_yaw_rate_radps,
+                )
+                .unwrap();
+                f.d0_m = rj.d0.xy().norm();
+                f.duration_s = rj.duration_s;
+                rejoin = Some(rj);
+                ctrl[HELD] = Some(c);
+                // The first call (dt = 0) below starts it from here.
+            }
+            let mut new_nu = nu_hat.clone();
+            for i in 0..n {
+                let Some(c) = ctrl[i].as_mut() else { continue };
+                let mut neigh = neighbours(i);
+                let (seen, dt) = match (&rejoin, i == HELD) {
+                    (Some(rj), true) => {
+                        let first = (t - rj.t0_s).abs() < 1e-9;
+                        (rj.apply(t, &r, &mut neigh), if first { 0.0 } else { 0.02 })
+                    }
+                    _ => (r, 0.02),
+                };
+                let out = c
+                    .step(&meas[i], &neigh, &seen, dt)
+                    .unwrap_or_else(|e| panic!("boat {} at t = {t:.2} s: {e}", i + 1));
+                f.blf_max = f.blf_max.max(out.blf_ratio);
+                if t >= hold_from_s {
+                    f.blf_from_hold_max = f.blf_from_hold_max.max(out.blf_ratio);
+                }
+                tau[i] = out.tau;
+                new_nu[i] = out.nu_hat;
+            }
+            nu_hat = new_nu;
+            if rejoin.is_some_and(|rj| rj.done(t)) {
+                rejoin = None;
+                stand_in[HELD] = false;
+            }
+            let err = |i: usize| (meas[i] - r.eta_d - mu[i]).xy().norm();
+            if t >= back_s + 30.0 {
+                if f.err_at_30_s.is_nan() {
+                    f.err_at_30_s = err(HELD);
+                }
+                f.err_after_30_s = f.err_after_30_s.max(err(HELD));
+            }
+            if t >= duration_s - 20.0 {
+                for i in 0..n {
+                    f.err_end = f.err_end.max(err(i));
+                }
+            }
+        }
+        for (v, tau) in vessels.iter_mut().zip(&tau) {
+            v.step(tau, 1e-3);
+        }
+    }
+    f
+}
+
+/// Held 40 s (the leader moves 4 m on): without the shift the cold start is outside the barrier
+/// set; with it the boat is driven back, no barrier breaks on any boat, and 30 s after its
+/// return its error is under 2 cm.
+#[test]
+fn held_boat_returns_to_its_slot_within_30s_inside_the_barrier() {
+    let f = run(20.0, 40.0, 130.0);
+    eprintln!("{f:?}");
+    assert!(
+        f.unshifted.is_some(),
+        "the un-shifted cold start is outside the barrier set (else this tests nothing)"
+    );
+    assert!(f.blf_max < 1.0, "a barrier broke: {}", f.blf_max);
+    assert!(
+        f.err_after_30_s < 0.02,
+        "boat 3's error from 30 s after its return: {:.4} m",
+        f.err_after_30_s
+    );
+    assert!(
+        f.err_end < 0.02,
+        "every boat's error at the end: {:.4} m",
+        f.err_end
+    );
+}
