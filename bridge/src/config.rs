@@ -150,6 +150,10 @@ pub struct BridgeRaw {
     /// A boat without a position this long is lost (s).
     #[serde(default = "default_position_timeout_s")]
     pub position_timeout_s: f64,
+    /// Round trip from a pose's instant to its force acting on the boat (s): the law runs on
+    /// the pose predicted that far ahead (docs/control-law.md, "Loop delay"); 0 = off.
+    #[serde(default)]
+    pub loop_delay_s: f64,
     /// "continue" | "stop".
     #[serde(default = "default_on_boat_lost")]
     pub on_boat_lost: String,
@@ -1284,6 +1288,12 @@ fn check_bridge(b: &BridgeRaw, p: &mut Problems) {
     }
     p.positive("bridge.telemetry_rate_hz", b.telemetry_rate_hz);
     p.positive("bridge.position_timeout_s", b.position_timeout_s);
+    if !(b.loop_delay_s.is_finite() && (0.0..=1.0).contains(&b.loop_delay_s)) {
+        p.push(
+            "bridge.loop_delay_s",
+            format!("must be in [0, 1] s (got {})", b.loop_delay_s),
+        );
+    }
     p.positive("bridge.max_position_jump_m", b.max_position_jump_m);
     p.positive("bridge.rejoin_speed_mps", b.rejoin_speed_mps);
     p.positive("bridge.rejoin_yaw_rate_radps", b.rejoin_yaw_rate_radps);

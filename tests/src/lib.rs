@@ -86,10 +86,27 @@ impl Proc {
     /// If it cannot be started.
     #[must_use]
     pub fn spawn(mut cmd: Command) -> Self {
+        cmd.stderr(Stdio::inherit());
+        Self::spawn_with_stderr_set(cmd)
+    }
+
+    /// Spawn `cmd` with stdout piped and stderr (its log) written to `log`, for runs whose
+    /// log is read back when a test fails.
+    ///
+    /// # Panics
+    /// If the log cannot be created or the command cannot be started.
+    #[must_use]
+    pub fn spawn_logged(mut cmd: Command, log: &Path) -> Self {
+        let file = std::fs::File::create(log)
+            .unwrap_or_else(|e| panic!("cannot create {}: {e}", log.display()));
+        cmd.stderr(file);
+        Self::spawn_with_stderr_set(cmd)
+    }
+
+    fn spawn_with_stderr_set(mut cmd: Command) -> Self {
         let mut child = cmd
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
             .spawn()
             .unwrap_or_else(|e| panic!("cannot start {cmd:?}: {e}"));
         let out = child.stdout.take().expect("stdout");
@@ -261,6 +278,26 @@ pub struct Rx {
     pub msg: Option<MavMessage>,
     /// When it arrived.
     pub at: Instant,
+}
+
+/// The text of a STATUSTEXT.
+#[must_use]
+pub fn statustext(rx: &Rx) -> Option<String> {
+    match &rx.msg {
+        Some(MavMessage::STATUSTEXT(s)) => Some(s.text.to_str().unwrap_or("").to_owned()),
+        _ => None,
+    }
+}
+
+/// The custom mode of autopilot `sysid`'s HEARTBEAT (component 1).
+#[must_use]
+pub fn heartbeat_mode(rx: &Rx, sysid: u8) -> Option<u32> {
+    match &rx.msg {
+        Some(MavMessage::HEARTBEAT(h)) if rx.sysid == sysid && rx.compid == 1 => {
+            Some(h.custom_mode)
+        }
+        _ => None,
+    }
 }
 
 /// Parse every frame of a byte chunk.

@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use flotilla_tests::{
-    config_for, read_tlog, repo_root, scratch_dir, start_bridge, start_sim, Bridge, FaultRelay,
-    Faults, Gcs, MavMessage, Rx, Sim,
+    config_for, heartbeat_mode, read_tlog, repo_root, scratch_dir, start_bridge, start_sim,
+    statustext, Bridge, FaultRelay, Faults, Gcs, MavMessage, Rx, Sim,
 };
 
 const HOLD: u32 = 4;
@@ -91,22 +91,6 @@ fn swarm(name: &str) -> Swarm {
         tlog,
         states,
         relays,
-    }
-}
-
-fn statustext(rx: &Rx) -> Option<String> {
-    match &rx.msg {
-        Some(MavMessage::STATUSTEXT(s)) => Some(s.text.to_str().unwrap_or("").to_owned()),
-        _ => None,
-    }
-}
-
-fn heartbeat_mode(rx: &Rx, sysid: u8) -> Option<u32> {
-    match &rx.msg {
-        Some(MavMessage::HEARTBEAT(h)) if rx.sysid == sysid && rx.compid == 1 => {
-            Some(h.custom_mode)
-        }
-        _ => None,
     }
 }
 

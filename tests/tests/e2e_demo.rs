@@ -17,25 +17,7 @@ fn paper_demo_six_boats_over_udp_keeps_formation() {
     let _one = ONE_AT_A_TIME
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
-    let out = scratch_dir("demo");
-    let mut cmd = Command::new(flotilla_bin());
-    cmd.args([
-        "demo",
-        "--boats",
-        "6",
-        "--telemetry-hz",
-        "50",
-        "--duration-s",
-        "120",
-        "--out",
-    ])
-    .arg(&out);
-    let mut p = Proc::spawn(cmd);
-    let status = p
-        .wait_timeout(Duration::from_secs(240))
-        .expect("the 120 s demo finishes within 240 s of wall time");
-    assert!(status.success(), "flotilla demo failed: {status}");
-
+    let out = run_demo("demo", &[], 120.0, Duration::from_secs(240));
     check_formation(&out, 119.9);
 
     // The .tlog holds every boat's positions as received.
@@ -60,6 +42,31 @@ fn paper_demo_six_boats_over_udp_keeps_formation() {
         })
         .count();
     assert!(forces >= 6 * 6_000, "{forces} RC_CHANNELS_OVERRIDE sent");
+}
+
+/// `flotilla demo --boats 6 --telemetry-hz 50 --duration-s D [extra] --out DIR`, which must
+/// finish successfully within `timeout`; returns DIR.
+fn run_demo(name: &str, extra: &[&str], duration_s: f64, timeout: Duration) -> std::path::PathBuf {
+    let out = scratch_dir(name);
+    let mut cmd = Command::new(flotilla_bin());
+    cmd.args([
+        "demo",
+        "--boats",
+        "6",
+        "--telemetry-hz",
+        "50",
+        "--duration-s",
+    ])
+    .arg(duration_s.to_string())
+    .args(extra)
+    .arg("--out")
+    .arg(&out);
+    let mut p = Proc::spawn(cmd);
+    let status = p.wait_timeout(timeout).unwrap_or_else(|| {
+        panic!("the {duration_s} s demo {extra:?} did not finish within {timeout:?}")
+    });
+    assert!(status.success(), "flotilla demo {extra:?} failed: {status}");
+    out
 }
 
 /// metrics.json of a demo run: completed, six boats, at least `min_sim_s` of vehicle time,
@@ -113,28 +120,11 @@ fn paper_demo_in_real_time_at_speedup_2_keeps_formation() {
     // 70 s of vehicle time at 2x: 35 s of wall time. The bridge is not in lockstep: a pose is
     // used when it arrives, the neighbours' poses are of other instants (advanced to its own,
     // docs/control-law.md), and the force reaches the boat a few milliseconds later.
-    let out = scratch_dir("demo-realtime");
-    let mut cmd = Command::new(flotilla_bin());
-    cmd.args([
-        "demo",
-        "--boats",
-        "6",
-        "--telemetry-hz",
-        "50",
-        "--speedup",
-        "2",
-        "--duration-s",
-        "70",
-        "--out",
-    ])
-    .arg(&out);
-    let mut p = Proc::spawn(cmd);
-    let status = p
-        .wait_timeout(Duration::from_secs(120))
-        .expect("the 70 s demo at 2x finishes within 120 s of wall time");
-    assert!(
-        status.success(),
-        "flotilla demo --speedup 2 failed: {status}"
+    let out = run_demo(
+        "demo-realtime",
+        &["--speedup", "2"],
+        70.0,
+        Duration::from_secs(120),
     );
     let m = check_formation(&out, 69.9);
     let wall = m["wall_time_s"].as_f64().unwrap_or(f64::NAN);

@@ -421,7 +421,12 @@ fn distributed_run(
             if let Some((_, ms)) = clock_offsets_ms.iter().find(|(b, _)| *b == k) {
                 extra.push(format!("--clock-offset-ms={ms}"));
             }
-            Some(Proc::spawn(run_cmd(&cfg, duration_s, &csv(k), &extra)))
+            extra.push("-v".to_owned());
+            let log = dir.join(format!("boat{}.log", k + 1));
+            Some(Proc::spawn_logged(
+                run_cmd(&cfg, duration_s, &csv(k), &extra),
+                &log,
+            ))
         })
         .collect();
     if let Some(k) = arm_via {
@@ -469,7 +474,11 @@ fn distributed_run(
         .flatten()
         .any(|p| p.child.try_wait().ok().flatten().is_some())
     {
-        assert!(Instant::now() < deadline, "no instance stopped by itself");
+        assert!(
+            Instant::now() < deadline,
+            "no instance stopped by itself; the instances' last lines on the start:\n{}",
+            log_tails(&dir)
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     let mut interrupted = Vec::new();
@@ -737,4 +746,39 @@ fn distributed_arm_to_one_instance_starts_all() {
         assert!(last >= d - 0.5, "boat {} drove to {last:.2} s", k + 1);
         assert!(blf < 1.0, "boat {}: barrier ratio {blf}", k + 1);
     }
+}
+
+/// Each instance's log lines about engaging, the start and holds (the last 12), for a
+/// failure message.
+fn log_tails(dir: &Path) -> String {
+    let mut out = String::new();
+    for k in 0..N {
+        let path = dir.join(format!("boat{}.log", k + 1));
+        let text = std::fs::read_to_string(&path).unwrap_or_default();
+        let lines: Vec<&str> = text
+            .lines()
+            .filter(|l| {
+                [
+                    "start",
+                    "engag",
+                    "held",
+                    "refused",
+                    "proposing",
+                    "clock offset",
+                ]
+                .iter()
+                .any(|w| l.contains(w))
+            })
+            .collect();
+        out.push_str(&format!(
+            "--- {} ({} lines)\n",
+            path.display(),
+            text.lines().count()
+        ));
+        for l in &lines[lines.len().saturating_sub(12)..] {
+            out.push_str(l);
+            out.push('\n');
+        }
+    }
+    out
 }

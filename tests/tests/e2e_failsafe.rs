@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use flotilla_tests::{
-    config_for, read_tlog, repo_root, scratch_dir, start_bridge, start_sim, Bridge, FaultRelay,
-    Faults, Gcs, MavMessage, Rx, Sim,
+    config_for, heartbeat_mode, read_tlog, repo_root, scratch_dir, start_bridge, start_sim,
+    statustext, Bridge, FaultRelay, Faults, Gcs, MavMessage, Rx, Sim,
 };
 use mavlink::dialects::ardupilotmega::{MavCmd, MavResult};
 
@@ -66,26 +66,10 @@ fn swarm(name: &str, edits: &[(&str, &str)]) -> (Sim, Bridge, Gcs, PathBuf, Faul
     (sim, bridge, gcs, tlog, relay)
 }
 
-fn statustext(rx: &Rx) -> Option<String> {
-    match &rx.msg {
-        Some(MavMessage::STATUSTEXT(s)) => Some(s.text.to_str().unwrap_or("").to_owned()),
-        _ => None,
-    }
-}
-
 fn hold_ack_from(rx: &Rx, sysid: u8) -> bool {
     rx.sysid == sysid
         && matches!(&rx.msg, Some(MavMessage::COMMAND_ACK(a))
             if a.command == MavCmd::MAV_CMD_DO_SET_MODE && a.result == MavResult::MAV_RESULT_ACCEPTED)
-}
-
-fn heartbeat_mode(rx: &Rx, sysid: u8) -> Option<u32> {
-    match &rx.msg {
-        Some(MavMessage::HEARTBEAT(h)) if rx.sysid == sysid && rx.compid == 1 => {
-            Some(h.custom_mode)
-        }
-        _ => None,
-    }
 }
 
 /// Wait until the leader runs and every boat is being driven (bridge named values flowing).

@@ -14,8 +14,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use flotilla_tests::{
-    config_for, parse_frames, read_tlog, repo_root, scratch_dir, start_bridge, start_sim, Bridge,
-    FaultRelay, Faults, Gcs, MavMessage, Rx, Sim,
+    config_for, heartbeat_mode, parse_frames, read_tlog, repo_root, scratch_dir, start_bridge,
+    start_sim, statustext, Bridge, FaultRelay, Faults, Gcs, MavMessage, Rx, Sim,
 };
 use mavlink::dialects::ardupilotmega::{
     ATTITUDE_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, NAMED_VALUE_FLOAT_DATA,
@@ -330,22 +330,6 @@ fn assert_forces(tau: [f64; 3]) {
     }
 }
 
-fn statustext(rx: &Rx) -> Option<String> {
-    match &rx.msg {
-        Some(MavMessage::STATUSTEXT(s)) => Some(s.text.to_str().unwrap_or("").to_owned()),
-        _ => None,
-    }
-}
-
-fn heartbeat_mode(rx: &Rx, sysid: u8) -> Option<u32> {
-    match &rx.msg {
-        Some(MavMessage::HEARTBEAT(h)) if rx.sysid == sysid && rx.compid == 1 => {
-            Some(h.custom_mode)
-        }
-        _ => None,
-    }
-}
-
 /// Wait until every boat is driven: the bridge's `bK_...` named values for all six.
 fn wait_driving(gcs: &mut Gcs, timeout: Duration) -> bool {
     let mut seen = [false; BOATS];
@@ -400,7 +384,7 @@ fn print_summary(name: &str, rows: &[Row], after_s: f64) {
 fn faults_loss_20pc_delay_100ms_keeps_barrier_and_bounds_error() {
     // The bound recorded in docs/reliability.md: 90.8 mm measured 2026-12-14 (debug build,
     // 2 shared cores) in the one run that held the barrier (blf_ratio 0.944).
-    loss_and_delay("loss-delay", 100, 0.10);
+    loss_and_delay("loss-delay", 0.2, 100, &[], 0.10);
 }
 
 /// (a') 20 % loss and 50 ms delay both ways (a 100 ms round trip, a fast telemetry radio):
@@ -410,17 +394,39 @@ fn faults_loss_20pc_delay_50ms_keeps_barrier_and_bounds_error() {
     // Measured 20.5 mm (blf_ratio 0.470) on 2026-12-14, debug build, 2 shared cores; the
     // bound leaves room for the load of a CI machine, and is still 12 times tighter than the
     // barrier (0.6 m).
-    loss_and_delay("loss-delay-50", 50, 0.05);
+    loss_and_delay("loss-delay-50", 0.2, 50, &[], 0.05);
 }
 
-fn loss_and_delay(name: &str, delay_ms: u64, err_bound_m: f64) {
+/// (a'') 100 ms delay both ways, no loss, with the loop delay compensated
+/// (`[bridge] loop_delay_s = 0.21`: the relay's 2 x 100 ms plus about one telemetry period of
+/// sampling and processing; docs/control-law.md, "Loop delay"). Measured 01:35 UTC, debug,
+/// 40 s from the slots: blf_ratio max 0.199, error after 30 s 6.1 mm; the same run without the
+/// compensation 0.555 and 14.3 mm.
+#[test]
+fn faults_delay_100ms_compensated_keeps_barrier_and_bounds_error() {
+    let edits = [(
+        "position_timeout_s = 0.5",
+        "loop_delay_s = 0.21\nposition_timeout_s = 0.5",
+    )];
+    loss_and_delay("delay-compensated", 0.0, 100, &edits, 0.02);
+}
+
+fn loss_and_delay(name: &str, loss: f64, delay_ms: u64, edits: &[(&str, &str)], err_bound_m: f64) {
     let faults = Faults {
-        loss: 0.2,
+        loss,
         delay: Duration::from_millis(delay_ms),
         ..Faults::default()
     };
     let _one = serial();
-    let mut s = swarm(name, faults, 60.0, Clock::RealTime);
+    let mut s = swarm_with(
+        name,
+        faults,
+        faults,
+        60.0,
+        edits,
+        Start::InSlots,
+        Clock::RealTime,
+    );
     assert!(
         wait_driving(&mut s.gcs, Duration::from_secs(30)),
         "all six boats driven within 30 s"
@@ -452,10 +458,10 @@ fn loss_and_delay(name: &str, delay_ms: u64, err_bound_m: f64) {
     for (k, r) in s.relays.iter().enumerate() {
         let st = r.stats();
         println!("{name}: relay {}: {st:?}", k + 1);
-        // The faults were really there: about a fifth lost each way.
+        // The faults were really there: the loss asked for, each way.
         for d in [st.to_boat, st.from_boat] {
             let p = d.dropped as f64 / d.received as f64;
-            assert!((p - 0.2).abs() < 0.03, "relay {}: lost {p}", k + 1);
+            assert!((p - loss).abs() < 0.03, "relay {}: lost {p}", k + 1);
         }
     }
     let (blf, tau, err) = summary(&rows, 30.0);

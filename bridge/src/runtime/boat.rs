@@ -21,6 +21,7 @@ use tracing::{debug, info, warn, Instrument};
 
 use super::geo::{Origin, Unwrap};
 use super::output::{self, Profile, RcCal, RcChannel};
+use super::predict::Predictor;
 use super::rejoin::{slot_neighbour, Rejoin};
 use super::route::LinkId;
 use super::settings::BoatSettings;
@@ -184,6 +185,9 @@ pub struct BoatContext {
     pub telemetry_rate_hz: f64,
     /// Wall-clock position timeout.
     pub position_timeout: Duration,
+    /// Round trip from a pose's instant to its force acting on the boat (s); 0: no loop-delay
+    /// compensation ([`super::predict`]).
+    pub loop_delay_s: f64,
     /// Leader path.
     pub leader: Arc<ReferencePath>,
     /// Leader delay after the start, s.
@@ -298,6 +302,10 @@ struct Boat {
     rejoining: bool,
     /// The return to the slot in progress (its shift d(t)).
     rejoin: Option<Rejoin>,
+    /// Loop-delay compensation: the forces sent and the last pose ([`Predictor`]).
+    predictor: Predictor,
+    /// The observer's lumped estimate of the last step (body frame), for the predictor.
+    f_hat: Vec3,
     /// Per-message checks of the telemetry.
     guard: TelemetryGuard,
     /// The last accepted pose for the GPS-jump check: time (ms), (north, east) m, earth
@@ -371,6 +379,8 @@ async fn boat_loop(
         pending_since: None,
         last_setpoint_wall: None,
         last_cmd: None,
+        predictor: Predictor::default(),
+        f_hat: Vec3::zeros(),
     };
     // 50 Hz wall tick: failsafe checks and retries, well inside the 1 s reaction budget.
     let mut tick = tokio::time::interval(Duration::from_millis(20));
@@ -1046,8 +1056,16 @@ impl Boat {
         };
         let leader_t_s = self.leader_t_s + dt_s;
         let lt = (leader_t_s - self.ctx.start_delay_s).max(0.0);
-        let reference: Reference = self.ctx.leader.sample(lt);
-        let Some(mut neighbours) = self.neighbours(&reference, leader_t_s) else {
+        // The law runs at the instant its force will act: loop_delay_s after the pose
+        // (docs/control-law.md, "Loop delay"); the measured instant for the records.
+        let delay_s = if cold { 0.0 } else { self.ctx.loop_delay_s };
+        let reference_now: Reference = self.ctx.leader.sample(lt);
+        let reference: Reference = if delay_s > 0.0 {
+            self.ctx.leader.sample(lt + delay_s)
+        } else {
+            reference_now
+        };
+        let Some(mut neighbours) = self.neighbours(&reference, leader_t_s + delay_s) else {
             self.send_neutral_sample().await;
             return;
         };
@@ -1073,7 +1091,22 @@ impl Boat {
             Some(rj) => rj.apply(self.leader_t_s, &reference, &mut neighbours),
             None => reference,
         };
-        let out = match controller.step(&eta, &neighbours, &seen, dt_s) {
+        if cold {
+            self.predictor.reset();
+        }
+        let eta_law = if delay_s > 0.0 {
+            let mbar_inv = self
+                .s
+                .params
+                .mbar
+                .try_inverse()
+                .unwrap_or_else(crate::control::Mat3::zeros);
+            self.predictor
+                .predict(leader_t_s, &eta, delay_s, &mbar_inv, &self.f_hat)
+        } else {
+            eta
+        };
+        let out = match controller.step(&eta_law, &neighbours, &seen, dt_s) {
             Ok(out) => out,
             Err(e) => {
                 self.hold(HoldReason::Controller(e.to_string())).await;
@@ -1097,11 +1130,13 @@ impl Boat {
         );
         self.last_cmd = Some(msg.clone());
         self.send_setpoint(msg).await;
+        self.predictor.sent(leader_t_s, out.tau);
+        self.f_hat = out.f_hat;
         // Neighbours read this estimate (Eq. 47).
         self.snap.nu_hat = out.nu_hat;
         self.snap.tau = out.tau;
         // Error against the real slot (not the shifted one the returning boat follows).
-        let e = eta - reference.eta_d - self.s.mu;
+        let e = eta - reference_now.eta_d - self.s.mu;
         self.snap.tracking_error_m = e.xy().norm();
         self.snap.blf_ratio = out.blf_ratio;
         self.snap.steps += 1;
@@ -1121,7 +1156,7 @@ impl Boat {
                 t_s: lt,
                 time_boot_ms: t_ms,
                 eta,
-                eta_d: reference.eta_d,
+                eta_d: reference_now.eta_d,
                 out,
             });
         }
@@ -1147,9 +1182,10 @@ impl Boat {
                 // The neighbour's pose is of another instant (its own telemetry, up to a
                 // period apart): advance it to this sample's (docs/control-law.md,
                 // "Neighbours of another instant").
-                let age_s = snap
-                    .eta_leader_t_s
-                    .map_or(0.0, |t| (leader_t_s - t).clamp(-MAX_ALIGN_S, MAX_ALIGN_S));
+                let age_s = snap.eta_leader_t_s.map_or(0.0, |t| {
+                    let max = MAX_ALIGN_S + self.ctx.loop_delay_s;
+                    (leader_t_s - t).clamp(-max, max)
+                });
                 neighbours.push(n.advanced(age_s));
             }
         }

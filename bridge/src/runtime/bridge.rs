@@ -486,6 +486,7 @@ pub async fn start(
         origin: settings.origin,
         telemetry_rate_hz: settings.telemetry_rate_hz,
         position_timeout: Duration::from_secs_f64(settings.position_timeout_s),
+        loop_delay_s: settings.loop_delay_s,
         leader: Arc::new(settings.leader.clone()),
         start_delay_s: settings.start_delay_s,
         snapshots: snapshots.clone(),

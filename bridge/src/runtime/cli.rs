@@ -268,6 +268,7 @@ pub fn settings_from_config(cfg: &Config) -> Result<RunSettings, SettingsError> 
         },
         telemetry_rate_hz: br.telemetry_rate_hz,
         position_timeout_s: br.position_timeout_s,
+        loop_delay_s: br.loop_delay_s,
         on_boat_lost,
         gcs,
         tlog: br.tlog.as_ref().map(PathBuf::from),

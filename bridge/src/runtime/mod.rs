@@ -24,6 +24,7 @@ pub mod geo;
 pub mod latency;
 pub mod output;
 pub mod peer;
+pub mod predict;
 pub mod rejoin;
 pub mod route;
 pub mod settings;

@@ -49,6 +49,8 @@ pub struct RunSettings {
     pub telemetry_rate_hz: f64,
     /// Wall-clock age after which a boat's position is stale.
     pub position_timeout_s: f64,
+    /// Loop delay the law compensates (s; `[bridge] loop_delay_s`, 0 = off).
+    pub loop_delay_s: f64,
     /// What the others do when one boat is held.
     pub on_boat_lost: OnBoatLost,
     /// Ground-station endpoints.

@@ -1,0 +1,138 @@
+//! Loop-delay compensation (a Smith predictor on the bridge side): with a known round trip D
+//! (pose measured at vehicle time t, its force applied from t + D), the law is run on the pose
+//! predicted at t + D instead of the measured one, so that the force it computes acts on the
+//! state it was computed for. The prediction starts from the measured pose, the velocity of the
+//! last two poses, and runs the forces already sent (in flight, and applied over [t, t + D])
+//! through the nominal model M_bar nu_dot = tau + f_hat (Eq. 12 with the observer's lumped
+//! estimate), with eta_dot = R(psi) nu (Eq. 1). docs/control-law.md, "Loop delay".
+//!
+//! Pure: times are leader times in seconds, passed in.
+
+use std::collections::VecDeque;
+
+use crate::control::math::advance_pose;
+use crate::control::{Mat3, Vec3};
+
+/// Forces kept: a few seconds at the highest telemetry rate.
+const HISTORY: usize = 512;
+/// Sub-step of the prediction (s).
+const STEP_S: f64 = 0.005;
+
+/// The forces sent, with the leader time of the pose each was computed on.
+#[derive(Debug, Clone, Default)]
+pub struct Predictor {
+    sent: VecDeque<(f64, Vec3)>,
+    last_pose: Option<(f64, Vec3)>,
+}
+
+impl Predictor {
+    /// Forget everything (a cold start of the controller).
+    pub fn reset(&mut self) {
+        self.sent.clear();
+        self.last_pose = None;
+    }
+
+    /// A force sent for the pose of leader time `t_s`.
+    pub fn sent(&mut self, t_s: f64, tau: Vec3) {
+        if self.sent.len() == HISTORY {
+            self.sent.pop_front();
+        }
+        self.sent.push_back((t_s, tau));
+    }
+
+    /// The force acting on the boat at leader time `t_s` with a loop delay `delay_s`: the last
+    /// one sent for a pose of time <= t_s - delay_s (none yet: zero).
+    fn acting(&self, t_s: f64, delay_s: f64) -> Vec3 {
+        self.sent
+            .iter()
+            .rev()
+            .find(|(ts, _)| *ts <= t_s - delay_s + 1e-9)
+            .map_or_else(Vec3::zeros, |(_, tau)| *tau)
+    }
+
+    /// The pose at `t_s + delay_s` predicted from the pose `eta` measured at `t_s` (heading
+    /// continuous), with `mbar_inv` = M_bar^-1 and `f_hat` the observer's lumped estimate (body
+    /// frame). Records `eta` for the next call's velocity. Without a previous pose, or with
+    /// `delay_s <= 0`, the measured pose itself.
+    pub fn predict(
+        &mut self,
+        t_s: f64,
+        eta: &Vec3,
+        delay_s: f64,
+        mbar_inv: &Mat3,
+        f_hat: &Vec3,
+    ) -> Vec3 {
+        let last = self.last_pose.replace((t_s, *eta));
+        let Some((t_prev, eta_prev)) = last else {
+            return *eta;
+        };
+        let h = t_s - t_prev;
+        if delay_s <= 0.0 || h <= 0.0 {
+            return *eta;
+        }
+        // Body velocity at the middle of the last interval, then moved on to t_s.
+        let psi_mid = 0.5 * (eta_prev.z + eta.z);
+        let (s, c) = psi_mid.sin_cos();
+        let d = (eta - eta_prev) / h;
+        let nu_mid = Vec3::new(c * d.x + s * d.y, -s * d.x + c * d.y, d.z);
+        let accel = |tau: Vec3| mbar_inv * (tau + f_hat);
+        let mut nu = nu_mid + accel(self.acting(t_s - 0.5 * h, delay_s)) * (0.5 * h);
+        let n = (delay_s / STEP_S).ceil().max(1.0);
+        let hs = delay_s / n;
+        let mut pose = *eta;
+        for k in 0..n as usize {
+            let t_k = t_s + k as f64 * hs;
+            let a = accel(self.acting(t_k + 0.5 * hs, delay_s));
+            // Constant acceleration over the sub-step: move with its mean velocity.
+            pose = advance_pose(&pose, &(nu + a * (0.5 * hs)), hs);
+            nu += a * hs;
+        }
+        pose
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn mbar_inv() -> Mat3 {
+        Mat3::from_diagonal(&Vec3::new(1.0 / 25.8, 1.0 / 33.8, 1.0 / 2.76))
+    }
+
+    #[test]
+    fn without_delay_or_history_the_pose_is_the_measurement() {
+        let mut p = Predictor::default();
+        let eta = Vec3::new(1.0, 2.0, 0.3);
+        assert_eq!(p.predict(0.0, &eta, 0.2, &mbar_inv(), &Vec3::zeros()), eta);
+        assert_eq!(p.predict(0.02, &eta, 0.0, &mbar_inv(), &Vec3::zeros()), eta);
+    }
+
+    #[test]
+    fn constant_velocity_without_force_goes_straight_on() {
+        let mut p = Predictor::default();
+        // Heading north-east at 0.5 m/s along the heading (body u).
+        let psi = std::f64::consts::FRAC_PI_4;
+        let v = Vec3::new(0.5 * psi.cos(), 0.5 * psi.sin(), 0.0);
+        let e0 = Vec3::new(0.0, 0.0, psi);
+        let e1 = e0 + v * 0.02;
+        p.predict(0.0, &e0, 0.2, &mbar_inv(), &Vec3::zeros());
+        let got = p.predict(0.02, &e1, 0.2, &mbar_inv(), &Vec3::zeros());
+        let want = e1 + v * 0.2;
+        assert!((got - want).norm() < 1e-12, "{got} vs {want}");
+    }
+
+    #[test]
+    fn the_forces_in_flight_are_what_moves_the_prediction() {
+        // At rest; a surge force of 2 N was sent for the pose of t = 0.0 and acts from 0.2 s.
+        // Predicting from t = 0.1 over 0.2 s: 0.1 s of no force, then 0.1 s of 2 N:
+        // x = 0.5 * (2 / 25.8) * 0.1^2.
+        let mut p = Predictor::default();
+        let e = Vec3::zeros();
+        p.sent(0.0, Vec3::new(2.0, 0.0, 0.0));
+        p.predict(0.08, &e, 0.2, &mbar_inv(), &Vec3::zeros());
+        let got = p.predict(0.1, &e, 0.2, &mbar_inv(), &Vec3::zeros());
+        let want = 0.5 * (2.0 / 25.8) * 0.01;
+        assert!((got.x - want).abs() < 1e-6, "{} vs {want}", got.x);
+        assert!(got.y.abs() < 1e-15 && got.z.abs() < 1e-15);
+    }
+}
