@@ -26,6 +26,7 @@ use flotilla_tests::{
     config_for, flotilla_bin, parse_frames, repo_root, scratch_dir, start_sim, Gcs, MavMessage,
     Proc, Sim,
 };
+use mavlink::dialects::ardupilotmega::MavModeFlag;
 
 /// One run at a time: each is seven processes in real time on a 2-core machine.
 static SERIAL: Mutex<()> = Mutex::new(());
@@ -129,6 +130,8 @@ type ModeLog = Arc<Mutex<Vec<Vec<(Instant, u32)>>>>;
 
 struct Observer {
     modes: ModeLog,
+    /// Each boat's latest armed bit (HEARTBEAT base_mode).
+    armed: Arc<Mutex<Vec<bool>>>,
     stop: Arc<AtomicBool>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
@@ -145,8 +148,9 @@ impl Observer {
             .collect();
         let boats = boats.to_vec();
         let modes = Arc::new(Mutex::new(vec![Vec::new(); boats.len()]));
+        let armed = Arc::new(Mutex::new(vec![false; boats.len()]));
         let stop = Arc::new(AtomicBool::new(false));
-        let (m, s) = (modes.clone(), stop.clone());
+        let (m, s, a) = (modes.clone(), stop.clone(), armed.clone());
         let thread = std::thread::spawn(move || {
             let hb = heartbeat_bytes();
             let mut last_hb = Instant::now() - Duration::from_secs(2);
@@ -164,6 +168,9 @@ impl Observer {
                             if let (true, 1, Some(MavMessage::HEARTBEAT(h))) =
                                 (usize::from(sysid) == k + 1, compid, msg)
                             {
+                                a.lock().unwrap()[k] = h
+                                    .base_mode
+                                    .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
                                 let mut m = m.lock().unwrap();
                                 if m[k].last().is_none_or(|(_, c)| *c != h.custom_mode) {
                                     m[k].push((Instant::now(), h.custom_mode));
@@ -177,6 +184,7 @@ impl Observer {
         });
         Self {
             modes,
+            armed,
             stop,
             thread: Some(thread),
         }
@@ -189,6 +197,12 @@ impl Observer {
 
     fn mode(&self, k: usize) -> Option<u32> {
         self.modes(k).last().map(|m| m.1)
+    }
+
+    /// Boat k in MANUAL and armed: driven by its instance (a Rover boots in MANUAL, disarmed,
+    /// so MANUAL alone says nothing).
+    fn driving(&self, k: usize) -> bool {
+        self.mode(k) == Some(MANUAL) && self.armed.lock().unwrap()[k]
     }
 }
 
@@ -220,9 +234,7 @@ fn arm_command() -> MavMessage {
 }
 
 fn heartbeat_bytes() -> Vec<u8> {
-    use mavlink::dialects::ardupilotmega::{
-        MavAutopilot, MavModeFlag, MavState, MavType, HEARTBEAT_DATA,
-    };
+    use mavlink::dialects::ardupilotmega::{MavAutopilot, MavState, MavType, HEARTBEAT_DATA};
     let mut raw = mavlink::MAVLinkV2MessageRaw::new();
     raw.serialize_message(
         mavlink::MavHeader {
@@ -438,10 +450,10 @@ fn distributed_run(
         let deadline = Instant::now() + Duration::from_secs(60);
         // As an operator would: ARM until the boats drive (the first may come before the
         // instances have read their boats' parameters).
-        while !(0..N).all(|b| observer.mode(b) == Some(MANUAL)) {
+        while !(0..N).all(|b| observer.driving(b)) {
             assert!(
                 Instant::now() < deadline,
-                "not every boat in MANUAL within 60 s of ARM to instance {}",
+                "not every boat in MANUAL and armed within 60 s of ARM to instance {}",
                 k + 1
             );
             gcs.heartbeat();
@@ -452,10 +464,10 @@ fn distributed_run(
     let mut killed_at = None;
     if let Some((k, after_s)) = kill {
         let deadline = Instant::now() + Duration::from_secs(60);
-        while !(0..N).all(|b| observer.mode(b) == Some(MANUAL)) {
+        while !(0..N).all(|b| observer.driving(b)) {
             assert!(
                 Instant::now() < deadline,
-                "not every boat in MANUAL within 60 s"
+                "not every boat in MANUAL and armed within 60 s"
             );
             std::thread::sleep(Duration::from_millis(50));
         }
