@@ -404,10 +404,7 @@ fn faults_loss_20pc_delay_50ms_keeps_barrier_and_bounds_error() {
 /// compensation 0.555 and 14.3 mm.
 #[test]
 fn faults_delay_100ms_compensated_keeps_barrier_and_bounds_error() {
-    let edits = [(
-        "position_timeout_s = 0.5",
-        "loop_delay_s = 0.21\nposition_timeout_s = 0.5",
-    )];
+    let edits = [("loop_delay_s = 0.0", "loop_delay_s = 0.21")];
     loss_and_delay("delay-compensated", 0.0, 100, &edits, 0.02);
 }
 
@@ -766,7 +763,25 @@ fn faults_simulator_restart_is_picked_up_again() {
         wait_driving(&mut s.gcs, Duration::from_secs(10)),
         "every boat driven again"
     );
-    run_for_no_barrier_break(&mut s.gcs, Duration::from_secs(5), &mut texts);
+    // Each boat returns to its slot at rejoin_speed_mps (0.1 m/s): 10-20 m away that is
+    // 100-200 s of vehicle time, a few seconds of wall time in lockstep. Run until every boat
+    // has said `rejoined formation` (at most 60 s of wall time), then 2 s more.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let rejoined = |texts: &[String]| {
+        (1..=BOATS).all(|b| {
+            texts
+                .iter()
+                .any(|t| t.contains(&format!("boat{b}: rejoined formation")))
+        })
+    };
+    while !rejoined(&texts) {
+        assert!(
+            Instant::now() < deadline,
+            "not every boat rejoined within 60 s (texts {texts:?})"
+        );
+        run_for_no_barrier_break(&mut s.gcs, Duration::from_secs(1), &mut texts);
+    }
+    run_for_no_barrier_break(&mut s.gcs, Duration::from_secs(2), &mut texts);
     s.stop();
     let rows = s.states();
     print_summary("restart", &rows, 0.0);

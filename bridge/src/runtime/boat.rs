@@ -1170,7 +1170,10 @@ impl Boat {
         for (j, w) in &self.s.links.neighbours {
             let snap = self.ctx.snapshots[*j].borrow();
             let mu = self.ctx.mus[*j];
-            if snap.stand_in {
+            // Not driven (held, returning, or not engaged yet: a simulator restart brings every
+            // boat back at once, some still connecting): its slot, so a returning boat's view
+            // of it does not jump when it is engaged.
+            if snap.stand_in || snap.phase != Phase::Engaged {
                 neighbours.push(slot_neighbour(reference, mu, *w));
             } else {
                 let n = Neighbour {
