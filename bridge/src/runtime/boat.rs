@@ -342,6 +342,7 @@ async fn boat_loop(
     snap_tx: watch::Sender<BoatSnapshot>,
     records: Option<mpsc::UnboundedSender<StateRecord>>,
 ) {
+    let mbar = settings.params.mbar;
     let mut b = Boat {
         s: settings,
         ctx,
@@ -379,7 +380,7 @@ async fn boat_loop(
         pending_since: None,
         last_setpoint_wall: None,
         last_cmd: None,
-        predictor: Predictor::default(),
+        predictor: Predictor::new(&mbar),
         f_hat: Vec3::zeros(),
     };
     // 50 Hz wall tick: failsafe checks and retries, well inside the 1 s reaction budget.
@@ -1095,14 +1096,8 @@ impl Boat {
             self.predictor.reset();
         }
         let eta_law = if delay_s > 0.0 {
-            let mbar_inv = self
-                .s
-                .params
-                .mbar
-                .try_inverse()
-                .unwrap_or_else(crate::control::Mat3::zeros);
             self.predictor
-                .predict(leader_t_s, &eta, delay_s, &mbar_inv, &self.f_hat)
+                .predict(leader_t_s, &eta, delay_s, &self.f_hat)
         } else {
             eta
         };

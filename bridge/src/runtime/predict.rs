@@ -19,13 +19,24 @@ const HISTORY: usize = 512;
 const STEP_S: f64 = 0.005;
 
 /// The forces sent, with the leader time of the pose each was computed on.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct Predictor {
+    mbar_inv: Mat3,
     sent: VecDeque<(f64, Vec3)>,
     last_pose: Option<(f64, Vec3)>,
 }
 
 impl Predictor {
+    /// For a boat of nominal inertia `mbar` (inverted once here, not at every step).
+    #[must_use]
+    pub fn new(mbar: &Mat3) -> Self {
+        Self {
+            mbar_inv: mbar.try_inverse().unwrap_or_else(Mat3::zeros),
+            sent: VecDeque::with_capacity(HISTORY),
+            last_pose: None,
+        }
+    }
+
     /// Forget everything (a cold start of the controller).
     pub fn reset(&mut self) {
         self.sent.clear();
@@ -51,17 +62,9 @@ impl Predictor {
     }
 
     /// The pose at `t_s + delay_s` predicted from the pose `eta` measured at `t_s` (heading
-    /// continuous), with `mbar_inv` = M_bar^-1 and `f_hat` the observer's lumped estimate (body
-    /// frame). Records `eta` for the next call's velocity. Without a previous pose, or with
+    /// continuous), with `f_hat` the observer's lumped estimate (body frame). Records `eta` for the next call's velocity. Without a previous pose, or with
     /// `delay_s <= 0`, the measured pose itself.
-    pub fn predict(
-        &mut self,
-        t_s: f64,
-        eta: &Vec3,
-        delay_s: f64,
-        mbar_inv: &Mat3,
-        f_hat: &Vec3,
-    ) -> Vec3 {
+    pub fn predict(&mut self, t_s: f64, eta: &Vec3, delay_s: f64, f_hat: &Vec3) -> Vec3 {
         let last = self.last_pose.replace((t_s, *eta));
         let Some((t_prev, eta_prev)) = last else {
             return *eta;
@@ -75,6 +78,7 @@ impl Predictor {
         let (s, c) = psi_mid.sin_cos();
         let d = (eta - eta_prev) / h;
         let nu_mid = Vec3::new(c * d.x + s * d.y, -s * d.x + c * d.y, d.z);
+        let mbar_inv = self.mbar_inv;
         let accel = |tau: Vec3| mbar_inv * (tau + f_hat);
         let mut nu = nu_mid + accel(self.acting(t_s - 0.5 * h, delay_s)) * (0.5 * h);
         let n = (delay_s / STEP_S).ceil().max(1.0);
@@ -95,28 +99,28 @@ impl Predictor {
 mod tests {
     use super::*;
 
-    fn mbar_inv() -> Mat3 {
-        Mat3::from_diagonal(&Vec3::new(1.0 / 25.8, 1.0 / 33.8, 1.0 / 2.76))
+    fn predictor() -> Predictor {
+        Predictor::new(&Mat3::from_diagonal(&Vec3::new(25.8, 33.8, 2.76)))
     }
 
     #[test]
     fn without_delay_or_history_the_pose_is_the_measurement() {
-        let mut p = Predictor::default();
+        let mut p = predictor();
         let eta = Vec3::new(1.0, 2.0, 0.3);
-        assert_eq!(p.predict(0.0, &eta, 0.2, &mbar_inv(), &Vec3::zeros()), eta);
-        assert_eq!(p.predict(0.02, &eta, 0.0, &mbar_inv(), &Vec3::zeros()), eta);
+        assert_eq!(p.predict(0.0, &eta, 0.2, &Vec3::zeros()), eta);
+        assert_eq!(p.predict(0.02, &eta, 0.0, &Vec3::zeros()), eta);
     }
 
     #[test]
     fn constant_velocity_without_force_goes_straight_on() {
-        let mut p = Predictor::default();
+        let mut p = predictor();
         // Heading north-east at 0.5 m/s along the heading (body u).
         let psi = std::f64::consts::FRAC_PI_4;
         let v = Vec3::new(0.5 * psi.cos(), 0.5 * psi.sin(), 0.0);
         let e0 = Vec3::new(0.0, 0.0, psi);
         let e1 = e0 + v * 0.02;
-        p.predict(0.0, &e0, 0.2, &mbar_inv(), &Vec3::zeros());
-        let got = p.predict(0.02, &e1, 0.2, &mbar_inv(), &Vec3::zeros());
+        p.predict(0.0, &e0, 0.2, &Vec3::zeros());
+        let got = p.predict(0.02, &e1, 0.2, &Vec3::zeros());
         let want = e1 + v * 0.2;
         assert!((got - want).norm() < 1e-12, "{got} vs {want}");
     }
@@ -126,11 +130,11 @@ mod tests {
         // At rest; a surge force of 2 N was sent for the pose of t = 0.0 and acts from 0.2 s.
         // Predicting from t = 0.1 over 0.2 s: 0.1 s of no force, then 0.1 s of 2 N:
         // x = 0.5 * (2 / 25.8) * 0.1^2.
-        let mut p = Predictor::default();
+        let mut p = predictor();
         let e = Vec3::zeros();
         p.sent(0.0, Vec3::new(2.0, 0.0, 0.0));
-        p.predict(0.08, &e, 0.2, &mbar_inv(), &Vec3::zeros());
-        let got = p.predict(0.1, &e, 0.2, &mbar_inv(), &Vec3::zeros());
+        p.predict(0.08, &e, 0.2, &Vec3::zeros());
+        let got = p.predict(0.1, &e, 0.2, &Vec3::zeros());
         let want = 0.5 * (2.0 / 25.8) * 0.01;
         assert!((got.x - want).abs() < 1e-6, "{} vs {want}", got.x);
         assert!(got.y.abs() < 1e-15 && got.z.abs() < 1e-15);
