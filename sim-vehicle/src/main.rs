@@ -44,6 +44,10 @@ struct Args {
     /// Forget a peer not heard for this many seconds (wall time).
     #[arg(long, default_value_t = 10.0)]
     peer_timeout_s: f64,
+    /// Boot the boats one after another over this many seconds (wall time), as a fleet's
+    /// boats boot at unrelated moments; 0: every boat at once, telemetry in step.
+    #[arg(long, default_value_t = 0.0)]
+    boot_spread_s: f64,
     /// MAVLink 2 signing key file: 32 raw bytes or 64 hex digits. Every boat then drops
     /// unsigned, wrongly signed and replayed frames and signs its own (docs/mavlink.md,
     /// "Signing"). The key is never logged.
@@ -79,6 +83,12 @@ fn main() -> anyhow::Result<()> {
     if !(args.speedup.is_finite() && args.speedup > 0.0) {
         bail!("--speedup {}: must be a positive number", args.speedup);
     }
+    if !(args.boot_spread_s.is_finite() && (0.0..=3600.0).contains(&args.boot_spread_s)) {
+        bail!(
+            "--boot-spread-s {}: must be between 0 and 3600 seconds",
+            args.boot_spread_s
+        );
+    }
     if args.lockstep_step_ms == 0 {
         bail!("--lockstep-step-ms must be at least 1");
     }
@@ -106,6 +116,7 @@ fn main() -> anyhow::Result<()> {
         lockstep_step: Duration::from_millis(args.lockstep_step_ms),
         outs,
         peer_timeout: Duration::from_secs_f64(args.peer_timeout_s.max(0.1)),
+        boot_spread: Duration::from_secs_f64(args.boot_spread_s),
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

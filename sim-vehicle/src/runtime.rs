@@ -41,6 +41,11 @@ pub struct RunOptions {
     pub outs: Vec<SocketAddr>,
     /// A peer not heard for this long (wall time) is forgotten.
     pub peer_timeout: Duration,
+    /// Boat k of N boots (starts its clock, heartbeat and streams) `boot_spread * (k - 1) / N`
+    /// after the process starts, as boats of a fleet boot at unrelated moments; zero: all at
+    /// once, which lines every boat's telemetry up within a millisecond (docs/performance.md,
+    /// "At scale").
+    pub boot_spread: Duration,
 }
 
 /// Startup failures.
@@ -177,6 +182,7 @@ impl Bound {
             .map(|d| d.as_micros() as u64)
             .unwrap_or(0);
         let mut tasks = Vec::new();
+        let n = self.boats.len().max(1) as u32;
         for (i, (b, sock)) in self.boats.into_iter().zip(self.sockets).enumerate() {
             let setup = setup_for(&opts, &b, boot_unix_us);
             let span = info_span!("boat", boat = i + 1, sysid = b.sysid);
@@ -185,7 +191,8 @@ impl Bound {
                 Signing::new(self.signing_key.clone()),
                 opts.lockstep.then_some(opts.lockstep_step),
             );
-            let task = BoatTask::new(sock, link, &opts, shutdown.clone());
+            let mut task = BoatTask::new(sock, link, &opts, shutdown.clone());
+            task.boot_delay = opts.boot_spread * i as u32 / n;
             tasks.push(tokio::spawn(task.run().instrument(span)));
         }
         info!(
@@ -233,6 +240,8 @@ struct BoatTask {
     speedup: f64,
     lockstep: bool,
     start: Instant,
+    /// Wall time before this boat boots ([`RunOptions::boot_spread`]).
+    boot_delay: Duration,
     shutdown: watch::Receiver<bool>,
 }
 
@@ -260,6 +269,7 @@ impl BoatTask {
             speedup: opts.speedup,
             lockstep: opts.lockstep,
             start: Instant::now(),
+            boot_delay: Duration::ZERO,
             shutdown,
         }
     }
@@ -283,6 +293,15 @@ impl BoatTask {
     }
 
     async fn run(mut self) {
+        if !self.boot_delay.is_zero() {
+            // Still booting: the socket is bound, nothing answers yet.
+            let mut shutdown = self.shutdown.clone();
+            tokio::select! {
+                () = tokio::time::sleep(self.boot_delay) => {}
+                _ = shutdown.wait_for(|s| *s) => return,
+            }
+            self.start = Instant::now();
+        }
         let mut buf = vec![0u8; 65_536];
         let tick = tokio::time::sleep(Duration::ZERO);
         tokio::pin!(tick);

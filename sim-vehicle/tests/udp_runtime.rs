@@ -21,6 +21,7 @@ fn opts(boats: usize) -> RunOptions {
         lockstep_step: Duration::from_millis(20),
         outs: Vec::new(),
         peer_timeout: Duration::from_secs(10),
+        boot_spread: Duration::ZERO,
     }
 }
 

@@ -12,6 +12,7 @@
 #   PROBE=20 tests/scale/measure.sh 1000 2 30 out/scale
 #   PERF=1 tests/scale/measure.sh 1000 2 20 out/scale     # also `perf record` the bridge
 #   BRIDGE_ARGS="--threads 1" tests/scale/measure.sh ...   # extra `flotilla run` flags
+#   SIM_ARGS="--boot-spread-s 1" tests/scale/measure.sh ... # extra `flotilla-sim` flags
 #
 # Ports: the simulator listens on SIM_PORT.. (default 20000), the probe on RELAY_PORT..
 # (default 40000). Every process started here is stopped here, by its own PID.
@@ -19,7 +20,7 @@ set -euo pipefail
 N=$1 D=$2 WINDOW_S=$3 OUT=$4
 HZ=${HZ:-20} SETTLE_S=${SETTLE_S:-5} PROBE=${PROBE:-0} PERF=${PERF:-0}
 SIM_PORT=${SIM_PORT:-20000} RELAY_PORT=${RELAY_PORT:-40000}
-BIN=${BIN:-target/release} BRIDGE_ARGS=${BRIDGE_ARGS:-}
+BIN=${BIN:-target/release} BRIDGE_ARGS=${BRIDGE_ARGS:-} SIM_ARGS=${SIM_ARGS:-}
 # The bridge runs at normal priority by default: under `nice` its latency measures the other
 # load on the machine more than itself. NICE_BRIDGE=nice to be polite instead.
 NICE_BRIDGE=${NICE_BRIDGE:-}
@@ -36,7 +37,7 @@ cleanup() {
 trap cleanup EXIT
 
 RUST_LOG=warn nice "$BIN/flotilla-sim" --boats "$N" --config "$RUN/config.toml" \
-  --listen "127.0.0.1:$SIM_PORT" >"$RUN/sim.out" 2>"$RUN/sim.err" &
+  --listen "127.0.0.1:$SIM_PORT" $SIM_ARGS >"$RUN/sim.out" 2>"$RUN/sim.err" &
 SIM=$!
 for _ in $(seq 600); do
   [ "$(wc -l <"$RUN/sim.out")" -ge "$N" ] && break
@@ -93,9 +94,10 @@ wait "$SIM" || true
 SIM=
 
 python3 - "$RUN" "$N" "$D" "$HZ" "$W0" "$W1" "$S0" "$S1" "$B0" "$B1" "$TCK" "$SIM_RSS" \
-  "$BR_RSS" "$LOAD0" "$LOAD1" "$T_START" "$T_LEADER" "$OUT/results.csv" "$LEADER" <<'EOF'
+  "$BR_RSS" "$LOAD0" "$LOAD1" "$T_START" "$T_LEADER" "$OUT/results.csv" "$LEADER" \
+  "$SIM_ARGS $BRIDGE_ARGS" <<'EOF'
 import json, os, sys
-run, n, d, hz, w0, w1, s0, s1, b0, b1, tck, srss, brss, l0, l1, ts, tl, csv, leader = sys.argv[1:]
+run, n, d, hz, w0, w1, s0, s1, b0, b1, tck, srss, brss, l0, l1, ts, tl, csv, leader, extra = sys.argv[1:]
 n, d, hz, tck = int(n), int(d), float(hz), int(tck)
 wall = float(w1) - float(w0)
 sim_cpu = (int(s1) - int(s0)) / tck / wall
@@ -111,6 +113,7 @@ if os.path.exists(p):
     outside.update({"lag_" + k: v for k, v in o["vehicle_time_lag_us"].items()})
 row = {
     "boats": n, "degree": d, "hz": hz, "window_s": round(wall, 2), "leader_started": leader,
+    "args": extra.strip().replace(",", ";"),
     "position_lost": sum(l.count("position lost") for l in open(os.path.join(run, "run.err"))),
     "startup_s": round(float(tl) - float(ts), 2),
     "sim_cpu_cores": round(sim_cpu, 3), "bridge_cpu_cores": round(br_cpu, 3),

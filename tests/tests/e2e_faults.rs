@@ -374,17 +374,19 @@ fn print_summary(name: &str, rows: &[Row], after_s: f64) {
     }
 }
 
-/// (a) 20 % loss and 100 ms delay both ways on every boat's link: the figure. NOT MET:
-/// the heading barrier of boat 4 or 6 breaks (2 of 3 runs before the neighbour alignment, and
-/// again after it, and with a 210 ms pose predictor tried by hand): a yaw limit cycle at ~1 Hz.
-/// The paper's barrier gain kappa z1 / (k_b^2 - z1^2) with k_b = 0.2 rad is ~50-125 1/s on the
-/// heading error, far beyond what a 200 ms round trip allows. docs/reliability.md.
+/// (a) 20 % loss and 100 ms delay both ways on every boat's link: the figure, with the
+/// loop delay compensated (`loop_delay_s = 0.21`, as (a'')). Without the compensation, and
+/// with the predictor alone, a heading barrier (boat 4 or 6) broke in a ~1 Hz yaw limit cycle.
+/// What holds it (runtime::boat::try_control, docs/reliability.md): a position whose ATTITUDE
+/// was lost is not stepped (its stale heading, through the predictor's two-pose velocity, was
+/// a yaw rate error times the delay), the neighbours read each boat's predicted pose, and
+/// every setpoint is sent twice. In process: bridge/tests/runtime_link_faults.rs.
 #[test]
-#[ignore = "fails: the paper's gains do not keep the heading barrier with 20 % loss and a 200 ms round trip (docs/reliability.md)"]
 fn faults_loss_20pc_delay_100ms_keeps_barrier_and_bounds_error() {
-    // The bound recorded in docs/reliability.md: 90.8 mm measured 2026-12-14 (debug build,
-    // 2 shared cores) in the one run that held the barrier (blf_ratio 0.944).
-    loss_and_delay("loss-delay", 0.2, 100, &[], 0.10);
+    // Measured 04:09-04:12 UTC, debug build, load 2.5-4: blf_ratio max 0.547 / 0.758 / 0.618,
+    // error after 30 s 17.2 / 23.1 / 19.9 mm; the bound leaves room for a loaded machine.
+    let edits = [("loop_delay_s = 0.0", "loop_delay_s = 0.21")];
+    loss_and_delay("loss-delay", 0.2, 100, &edits, 0.05);
 }
 
 /// (a') 20 % loss and 50 ms delay both ways (a 100 ms round trip, a fast telemetry radio):
@@ -702,13 +704,12 @@ fn faults_3s_cut_holds_within_1s_and_rejoins() {
 }
 
 /// (c) The simulator is killed mid-run and a new one started on other ports: the relays are
-/// pointed at it and the bridge sets every boat up again and drives it. INTERMITTENT: passed
-/// 4 times, failed in 2 of 4 clean-clone CI runs (02:15, 02:41 UTC). When some boats notice the
-/// restart at once and others only after a position timeout (~3.9 s later), a returning boat
-/// broke its x barrier at the start of its return and another was not back in MANUAL. Not
-/// understood yet; docs/reliability.md.
+/// pointed at it and the bridge sets every boat up again and drives it. Every boat notices the
+/// reboot within 2 s (a boat whose first new sample is of the default 1 Hz streams, 50 setpoints
+/// away in lockstep, took 3.5-3.9 s before the bridge asked for the streams again on a position
+/// timeout), and none is driven before a heartbeat of its new boot shows it armed (driven on the
+/// old boot's `armed`, a disarmed boat stood still until its x barrier broke). docs/reliability.md.
 #[test]
-#[ignore = "intermittent: a returning boat's barrier can break when the boats notice the restart at different moments (docs/reliability.md)"]
 fn faults_simulator_restart_is_picked_up_again() {
     let _one = serial();
     // Lockstep runs several times faster than wall time: no stop by leader time, SIGINT at
@@ -725,6 +726,9 @@ fn faults_simulator_restart_is_picked_up_again() {
         "all six boats driven within 30 s"
     );
     run_for_no_barrier_break(&mut s.gcs, Duration::from_secs(5), &mut texts);
+    // Texts from here on: a stall of the machine can hold every boat (`position lost`) and
+    // rejoin it before the restart, and that `rejoined formation` must not count.
+    let before_restart = texts.len();
     drop(s.sim.take());
     let args = sim_args(&s.sim_cfg, s.clock);
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
@@ -757,9 +761,16 @@ fn faults_simulator_restart_is_picked_up_again() {
     });
     println!("restart: noticed {noticed:?}, MANUAL again {manual:?}, texts {texts:?}");
     for k in 0..BOATS {
+        let n = noticed[k].unwrap_or_else(|| {
+            panic!(
+                "boat {}: no `rebooted`/`link back` (texts {texts:?})",
+                k + 1
+            )
+        });
+        // Position timeout (0.5 s) + asking for the streams again + one setpoint.
         assert!(
-            noticed[k].is_some(),
-            "boat {}: no `rebooted`/`link back` (texts {texts:?})",
+            n < Duration::from_secs(2),
+            "boat {}: noticed the restart {n:?} after it",
             k + 1
         );
         assert!(manual[k].is_some(), "boat {}: not back in MANUAL", k + 1);
@@ -774,7 +785,7 @@ fn faults_simulator_restart_is_picked_up_again() {
     let deadline = Instant::now() + Duration::from_secs(60);
     let rejoined = |texts: &[String]| {
         (1..=BOATS).all(|b| {
-            texts
+            texts[before_restart..]
                 .iter()
                 .any(|t| t.contains(&format!("boat{b}: rejoined formation")))
         })
@@ -788,6 +799,13 @@ fn faults_simulator_restart_is_picked_up_again() {
     }
     run_for_no_barrier_break(&mut s.gcs, Duration::from_secs(2), &mut texts);
     s.stop();
+    for b in 1..=BOATS {
+        let early = driven_before_armed(&s.tlog, b as u8, &format!("boat{b}: rebooted"));
+        assert_eq!(
+            early, 0,
+            "boat {b}: {early} non-neutral overrides after the reboot before a heartbeat showed it armed"
+        );
+    }
     let rows = s.states();
     print_summary("restart", &rows, 0.0);
     for b in 1..=BOATS {
@@ -815,6 +833,40 @@ fn faults_simulator_restart_is_picked_up_again() {
             last.err_m
         );
     }
+}
+
+/// Non-neutral RC_CHANNELS_OVERRIDEs to `sysid` in the tlog from the STATUSTEXT containing
+/// `marker` on, sent while no HEARTBEAT of that boat since the marker showed it armed in MANUAL.
+fn driven_before_armed(tlog: &Path, sysid: u8, marker: &str) -> usize {
+    let log = read_tlog(tlog);
+    let start = log
+        .iter()
+        .position(|(_, _, _, m)| {
+            matches!(m, Some(MavMessage::STATUSTEXT(s))
+                if s.text.to_str().unwrap_or("").contains(marker))
+        })
+        .unwrap_or_else(|| panic!("no STATUSTEXT with `{marker}` in the tlog"));
+    let mut armed = false;
+    let mut early = 0;
+    for (_, from, compid, m) in &log[start..] {
+        match m {
+            Some(MavMessage::HEARTBEAT(h)) if *from == sysid && *compid == 1 => {
+                armed = h.custom_mode == MANUAL
+                    && h.base_mode.contains(
+                        mavlink::dialects::ardupilotmega::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
+                    );
+            }
+            Some(MavMessage::RC_CHANNELS_OVERRIDE(rc))
+                if rc.target_system == sysid
+                    && !armed
+                    && [rc.chan1_raw, rc.chan3_raw, rc.chan4_raw] != [1500, 1500, 1500] =>
+            {
+                early += 1;
+            }
+            _ => {}
+        }
+    }
+    early
 }
 
 /// A valid frame of a harmless kind (no command, no parameter, no setpoint) with random fields

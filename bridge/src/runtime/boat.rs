@@ -9,6 +9,7 @@
 //! vehicle time).
 
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -19,17 +20,54 @@ use mavlink::dialects::ardupilotmega::{
 use tokio::sync::{mpsc, watch};
 use tracing::{debug, info, warn, Instrument};
 
+use super::bridge::BRIDGE_COMPID;
 use super::geo::{Origin, Unwrap};
+use super::latency::{frame_msgid, is_setpoint, Latency, PoseMark};
 use super::output::{self, Profile, RcCal, RcChannel};
 use super::predict::Predictor;
 use super::rejoin::{slot_neighbour, Rejoin};
 use super::route::LinkId;
 use super::settings::BoatSettings;
 use super::telemetry_check::{self as check, Action, Bad, BoatSafety, Stream, TelemetryGuard};
-use super::wire::{char_array, char_text, Frame, Msg};
+use super::wire::{char_array, char_text, encode, Frame, Msg};
 use crate::control::{
     rotation, ControlError, ControlOutput, Controller, Neighbour, Reference, ReferencePath, Vec3,
 };
+
+/// Sending straight on a boat's UDP socket (udpout: one fixed target), past the router: a
+/// pose's setpoint then takes one task hop instead of three. Used only where the router adds
+/// nothing to a boat's own messages: no signing key (one signer) and no `.tlog` (one writer).
+/// docs/architecture.md, "From a datagram to a force"; docs/performance.md, "At scale".
+#[derive(Debug, Clone)]
+pub struct DirectOut {
+    /// The link's socket (its task receives on it).
+    pub sock: Arc<tokio::net::UdpSocket>,
+    /// The boat's address.
+    pub target: std::net::SocketAddr,
+    /// The bridge's sequence number, shared with the router.
+    pub seq: Arc<AtomicU8>,
+    /// The link's last pose instant, for the latency histogram.
+    pub pose: Arc<PoseMark>,
+    /// The latency histogram.
+    pub latency: Arc<Latency>,
+}
+
+impl DirectOut {
+    /// Encode and send now; a full socket buffer drops the datagram, as a radio would.
+    fn send(&self, sysid: u8, msg: &Msg) {
+        let seq = self.seq.fetch_add(1, Ordering::Relaxed);
+        let bytes = encode(sysid, BRIDGE_COMPID, seq, msg);
+        if let Err(e) = self.sock.try_send_to(&bytes, self.target) {
+            debug!("send to {}: {e}", self.target);
+            return;
+        }
+        if frame_msgid(&bytes).is_some_and(is_setpoint) {
+            if let Some(d) = self.pose.take() {
+                self.latency.record(d);
+            }
+        }
+    }
+}
 
 /// Where an outgoing message goes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -193,9 +231,9 @@ pub struct BoatContext {
     /// Leader delay after the start, s.
     pub start_delay_s: f64,
     /// Every boat's snapshot (neighbours are read from here).
-    pub snapshots: Vec<watch::Receiver<BoatSnapshot>>,
+    pub snapshots: Arc<[watch::Receiver<BoatSnapshot>]>,
     /// Every boat's offset mu.
-    pub mus: Vec<Vec3>,
+    pub mus: Arc<[Vec3]>,
     /// Lockstep simulator: every setpoint advances the boat's clock by one telemetry period
     /// (one setpoint per pose), and the bridge kicks a silent boat.
     pub lockstep: bool,
@@ -236,6 +274,22 @@ const LOCKSTEP_KICK: Duration = Duration::from_millis(60);
 /// The same while driving: only a lost datagram stalls the loop; kick well before the
 /// position timeout, with the last command (what a real boat keeps applying).
 const LOCKSTEP_KICK_DRIVING: Duration = Duration::from_millis(200);
+/// Period of a boat's wall tick (failsafe checks, retries, lockstep kicks). Lockstep kicks a
+/// silent boat after [`LOCKSTEP_KICK`], so it ticks at 50 Hz; on time the tick only has to
+/// notice a stale position well within the 1 s failsafe budget: 10 Hz, or a quarter of a
+/// shorter position timeout. At 1000 boats 50 Hz ticks were 50,000 wake-ups a second
+/// (docs/performance.md, "At scale").
+fn tick_period(lockstep: bool, position_timeout: Duration) -> Duration {
+    if lockstep {
+        Duration::from_millis(20)
+    } else {
+        (position_timeout / 4).clamp(Duration::from_millis(5), Duration::from_millis(100))
+    }
+}
+
+/// Longest time since the last law step for which a pose with a stale heading is left out
+/// (`try_control`, with a loop delay).
+const MAX_SKIP_S: f64 = 0.1;
 /// Longest time a neighbour's pose is advanced (or taken back) to the boat's own instant;
 /// older data is the position timeout's business.
 const MAX_ALIGN_S: f64 = 0.25;
@@ -264,6 +318,8 @@ struct Boat {
     ctx: BoatContext,
     link: LinkId,
     out: mpsc::Sender<Outgoing>,
+    /// Messages to the boat go straight on its socket (else through the router).
+    direct: Option<DirectOut>,
     records: Option<mpsc::UnboundedSender<StateRecord>>,
     snap_tx: watch::Sender<BoatSnapshot>,
     snap: BoatSnapshot,
@@ -276,6 +332,8 @@ struct Boat {
     last_local_wall: Option<Instant>,
     last_setup_sent: Option<Instant>,
     params: BTreeMap<String, f32>,
+    /// [`Boat::params_complete`] as of the last change of `params` (asked on every tick).
+    params_ok: bool,
     refused_reported: Option<String>,
     cal: RcCal,
 
@@ -311,6 +369,12 @@ struct Boat {
     /// The last accepted pose for the GPS-jump check: time (ms), (north, east) m, earth
     /// velocity of the observer then (m/s). `None`: accept the next pose as it is.
     jump_ref: Option<(u32, [f64; 2], [f64; 2])>,
+    /// The streams were asked for again since the last pose (position silent, link alive).
+    streams_reasked: bool,
+    /// The mode and arming last seen are stale (held, rebooted): heartbeats count again only
+    /// after the boat has answered a mode or arming command sent since, as heartbeats queued
+    /// before it (a stalled bridge, a boat that had not yet taken the HOLD) show the old state.
+    mode_unconfirmed: bool,
 }
 
 /// Spawn-ready boat task body.
@@ -320,7 +384,7 @@ struct Boat {
 pub fn run_boat(
     settings: BoatSettings,
     ctx: BoatContext,
-    link: LinkId,
+    link: (LinkId, Option<DirectOut>),
     from_boat: mpsc::Receiver<Frame>,
     cmds: mpsc::Receiver<BoatCmd>,
     out: mpsc::Sender<Outgoing>,
@@ -335,7 +399,7 @@ pub fn run_boat(
 async fn boat_loop(
     settings: BoatSettings,
     ctx: BoatContext,
-    link: LinkId,
+    (link, direct): (LinkId, Option<DirectOut>),
     mut from_boat: mpsc::Receiver<Frame>,
     mut cmds: mpsc::Receiver<BoatCmd>,
     out: mpsc::Sender<Outgoing>,
@@ -348,6 +412,7 @@ async fn boat_loop(
         ctx,
         link,
         out,
+        direct,
         records,
         snap_tx,
         snap: BoatSnapshot::default(),
@@ -358,6 +423,7 @@ async fn boat_loop(
         last_local_wall: None,
         last_setup_sent: None,
         params: BTreeMap::new(),
+        params_ok: false,
         refused_reported: None,
         cal: RcCal::default(),
         want_engaged: false,
@@ -376,6 +442,8 @@ async fn boat_loop(
         rejoin: None,
         guard: TelemetryGuard::default(),
         jump_ref: None,
+        streams_reasked: false,
+        mode_unconfirmed: false,
         pending: None,
         pending_since: None,
         last_setpoint_wall: None,
@@ -383,8 +451,8 @@ async fn boat_loop(
         predictor: Predictor::new(&mbar),
         f_hat: Vec3::zeros(),
     };
-    // 50 Hz wall tick: failsafe checks and retries, well inside the 1 s reaction budget.
-    let mut tick = tokio::time::interval(Duration::from_millis(20));
+    // Wall tick: failsafe checks and retries, well inside the 1 s reaction budget.
+    let mut tick = tokio::time::interval(tick_period(b.ctx.lockstep, b.ctx.position_timeout));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         tokio::select! {
@@ -418,7 +486,10 @@ impl Boat {
     fn publish(&mut self) {
         self.snap.leader_t_s = self.started.then_some(self.leader_t_s);
         self.snap_tx.send_replace(self.snap.clone());
-        self.ctx.published.notify_waiters();
+        // Only lockstep boats wait for each other.
+        if self.ctx.lockstep {
+            self.ctx.published.notify_waiters();
+        }
     }
 
     /// Send a setpoint (force or neutral) to the boat.
@@ -428,6 +499,10 @@ impl Boat {
     }
 
     async fn send(&self, msg: Msg) {
+        if let Some(d) = &self.direct {
+            d.send(self.ctx.bridge_sysid, &msg);
+            return;
+        }
         let _ = self
             .out
             .send(Outgoing {
@@ -665,10 +740,17 @@ impl Boat {
         }
         match msg {
             Msg::HEARTBEAT(hb) => {
-                self.snap.mode = Some(hb.custom_mode);
-                self.snap.armed = hb
-                    .base_mode
-                    .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+                if self.mode_unconfirmed {
+                    debug!(
+                        "heartbeat (mode {}) not used: it may predate our command",
+                        hb.custom_mode
+                    );
+                } else {
+                    self.snap.mode = Some(hb.custom_mode);
+                    self.snap.armed = hb
+                        .base_mode
+                        .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+                }
                 if self.setup_needed {
                     self.setup_needed = false;
                     self.send_setup().await;
@@ -682,6 +764,7 @@ impl Boat {
                 {
                     let changed =
                         self.params.insert(name.clone(), pv.param_value) != Some(pv.param_value);
+                    self.params_ok = self.params_complete();
                     if changed {
                         debug!("param {name} = {}", pv.param_value);
                     }
@@ -689,6 +772,15 @@ impl Boat {
                 }
             }
             Msg::COMMAND_ACK(ack) => {
+                if matches!(
+                    ack.command,
+                    MavCmd::MAV_CMD_DO_SET_MODE | MavCmd::MAV_CMD_COMPONENT_ARM_DISARM
+                ) && self.mode_unconfirmed
+                {
+                    // The boat has taken a command sent after the hold or reboot: the
+                    // heartbeats from here on show its state after it (one link keeps order).
+                    self.mode_unconfirmed = false;
+                }
                 if ack.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL
                     && ack.result == MavResult::MAV_RESULT_ACCEPTED
                 {
@@ -846,6 +938,7 @@ impl Boat {
             self.ekf_origin_ned = None;
             self.last_local_wall = None;
             self.params.clear();
+            self.params_ok = false;
             self.unwrap.reset();
             self.controller = None;
             self.last_meas_ms = None;
@@ -856,6 +949,16 @@ impl Boat {
             self.guard.reset();
             self.jump_ref = None;
             self.rejoin = None;
+            // A rebooted autopilot is disarmed, in its boot mode: the mode and arming last seen
+            // are of the old boot. Drive only once a fresh heartbeat shows the profile's mode
+            // and armed (and arm it meanwhile): with the old `armed` the law pushed a disarmed
+            // boat that stood still until its x barrier broke (docs/reliability.md, restart).
+            self.snap.mode = None;
+            self.snap.armed = false;
+            self.snap.driving_ready = false;
+            self.last_mode_cmd = None;
+            // Only a boat the bridge commands gets the commands whose answer lifts this.
+            self.mode_unconfirmed = self.commandable();
             // Picked up again while the leader runs: a rejoin into the slot.
             self.rejoining = self.started;
             if self.started {
@@ -865,6 +968,8 @@ impl Boat {
                 self.snap.phase = Phase::Connecting;
             }
             self.send_setup().await;
+            // Neighbours see the stand-in at once, not at the next pose.
+            self.publish();
         }
     }
 
@@ -925,6 +1030,7 @@ impl Boat {
         self.jump_ref = Some((t_ms, ned, [vel.x, vel.y]));
         self.last_meas_ms = Some(t_ms);
         self.last_pos_wall = Some(Instant::now());
+        self.streams_reasked = false;
         self.snap.eta = Some(eta);
         self.snap.time_boot_ms = t_ms;
         self.snap.eta_leader_t_s = match self.last_step_ms {
@@ -954,6 +1060,9 @@ impl Boat {
             self.snap.mode = None;
             self.snap.armed = false;
             self.snap.driving_ready = false;
+            // A heartbeat still queued from before the HOLD (a stalled bridge: held and back
+            // within a millisecond) would show MANUAL for a boat that is in HOLD now.
+            self.mode_unconfirmed = true;
         }
         if let Some((old, _)) = self.pending {
             debug!("sample at {old} ms replaced by {t_ms} ms before it was used");
@@ -1032,6 +1141,33 @@ impl Boat {
         self.pending = None;
         let t_now_ms = f64::from(t_ms);
         let cold = self.controller.is_none();
+        // With a loop delay, a position whose ATTITUDE was lost (`position` then takes the
+        // latest one: half a period or more older, or the one the last pose already had; the
+        // two streams need not be in phase) is not stepped: through the predictor's two-pose
+        // velocity a heading that stood still for a period and then jumped becomes a yaw rate
+        // error times the delay, what broke the heading barrier with 20 % loss and 100 ms each
+        // way (bridge/tests/runtime_link_faults.rs). The boat keeps the last force, as after a
+        // lost pose; the neighbours see the heading moved on with the yaw rate.
+        let heading_ms = self.att.map(|(ta, _)| ta);
+        let heading_age_s = heading_ms.map_or(0.0, |ta| (f64::from(t_ms) - f64::from(ta)) * 1e-3);
+        let stale_heading =
+            heading_age_s >= 0.5 * tel_period_s || self.predictor.heading_reused(heading_ms);
+        // At most MAX_SKIP_S since the last step: a heading stream that is slow or out of step
+        // (a SET_MESSAGE_INTERVAL not applied yet) must not leave the boat undriven.
+        let since_step_s = self.last_step_ms.map_or(0.0, |l| (t_now_ms - l) * 1e-3);
+        if !cold
+            && self.ctx.loop_delay_s > 0.0
+            && !self.ctx.lockstep
+            && stale_heading
+            && since_step_s < MAX_SKIP_S
+        {
+            let r = self.snap.nu_hat.z;
+            if let Some(e) = self.snap.eta.as_mut() {
+                e.z += r * heading_age_s;
+            }
+            debug!("sample at {t_ms} ms skipped: its heading is of {heading_ms:?} ms");
+            return;
+        }
         if cold && self.rejoining {
             // A cold start from the pose measured now. The mode handshake took time in which
             // the others' leader time went on: take it up again at this moment, not when the
@@ -1124,8 +1260,23 @@ impl Boat {
             &self.cal,
         );
         self.last_cmd = Some(msg.clone());
+        if self.ctx.loop_delay_s > 0.0 {
+            // The prediction assumes each force reaches the boat: sent twice, a setpoint is
+            // lost only if both copies are (p^2, 4 % at 20 % loss per datagram).
+            self.send_setpoint(msg.clone()).await;
+        }
         self.send_setpoint(msg).await;
-        self.predictor.sent(leader_t_s, out.tau);
+        if self.ctx.loop_delay_s > 0.0 {
+            // Only a predicting boat keeps its forces (16 KB a boat once the history is full).
+            self.predictor.sent(leader_t_s, out.tau);
+            self.predictor.set_heading_ms(heading_ms);
+            // The neighbours read the pose the law ran on, at its instant t + D: moved on
+            // with the forces in flight, where the measured one moved on with nu_hat alone
+            // is off by their effect (delay only: error after 30 s 2.5 mm instead of 19 mm
+            // in bridge/tests/runtime_link_faults.rs).
+            self.snap.eta = Some(eta_law);
+            self.snap.eta_leader_t_s = Some(leader_t_s + delay_s);
+        }
         self.f_hat = out.f_hat;
         // Neighbours read this estimate (Eq. 47).
         self.snap.nu_hat = out.nu_hat;
@@ -1334,6 +1485,12 @@ impl Boat {
     async fn on_tick(&mut self) {
         let now = Instant::now();
         let Some(last_rx) = self.last_rx else { return };
+        // Lockstep: a sample waiting for a slower boat is looked at again at every tick too,
+        // not only when a boat publishes, so that LOCKSTEP_MAX_WAIT ends the wait even when
+        // every other boat is waiting as well.
+        if self.pending.is_some() {
+            self.try_control().await;
+        }
         // Lockstep: a boat that got no setpoint for a while has a stopped clock (no position
         // yet, a lost datagram, telemetry off): kick it with one sample of neutral.
         let driving = self.snap.phase == Phase::Engaged && self.snap.driving_ready && self.started;
@@ -1356,8 +1513,23 @@ impl Boat {
                 _ => self.send_neutral_sample().await,
             }
         }
+        // Position silent while the boat still talks (heartbeats): it may have rebooted within
+        // LINK_LOST, or another ground station changed its rates. Ask for the streams again:
+        // their first sample shows a reboot (time_boot_ms back), where the boat's default rates
+        // (1 Hz; in lockstep 1 s of vehicle time is 50 setpoints) would take seconds.
+        if !self.streams_reasked
+            && now.duration_since(last_rx) < LINK_LOST
+            && self
+                .last_pos_wall
+                .is_some_and(|t| now.duration_since(t) > self.ctx.position_timeout)
+        {
+            self.streams_reasked = true;
+            info!("position silent, link alive: asking for the streams again");
+            self.intervals_acked = [false; 3];
+            self.last_setup_sent = None;
+        }
         // Setup and parameters: retry until complete.
-        let setup_pending = !self.params_complete()
+        let setup_pending = !self.params_ok
             || !self.intervals_acked.iter().all(|a| *a)
             || self.ekf_origin_ned.is_none();
         if setup_pending
@@ -1395,8 +1567,11 @@ impl Boat {
                         .await;
                     }
                 }
-                self.snap.driving_ready = self.mode_ok();
-                self.publish();
+                let ready = self.mode_ok();
+                if ready != self.snap.driving_ready {
+                    self.snap.driving_ready = ready;
+                    self.publish();
+                }
             }
             Phase::Held(_)
                 if self.snap.mode != Some(output::mode::HOLD)

@@ -6,6 +6,7 @@
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::path::Path;
+use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime};
 
@@ -18,9 +19,10 @@ use tokio::sync::{mpsc, oneshot, watch};
 use tracing::{debug, info, warn};
 
 use super::boat::{
-    run_boat, BoatCmd, BoatContext, BoatSnapshot, Dest, HoldReason, Outgoing, Phase, StateRecord,
+    run_boat, BoatCmd, BoatContext, BoatSnapshot, Dest, DirectOut, HoldReason, Outgoing, Phase,
+    StateRecord,
 };
-use super::latency::{frame_msgid, is_pose, is_setpoint, Latency};
+use super::latency::{frame_msgid, is_pose, is_setpoint, Latency, PoseMark};
 use super::route::{FrameKind, LinkId, LinkRole, Route, RouteTable};
 use super::settings::{OnBoatLost, RunSettings};
 use super::signing::{spawn_filter, unix_now_us, Rejections, Signer, SigningState};
@@ -120,7 +122,7 @@ impl RunningBridge {
 
 /// A link's transport, opened (UDP) or to be connected by its task (TCP, serial).
 enum LinkIo {
-    Udp(UdpSocket, Option<SocketAddr>),
+    Udp(Arc<UdpSocket>, Option<SocketAddr>),
     Tcp(String),
     Serial { path: String, baud: u32 },
 }
@@ -131,7 +133,10 @@ async fn bind(ep: &Endpoint) -> Result<LinkIo, BridgeError> {
         source,
     };
     match ep {
-        Endpoint::UdpIn(addr) => Ok(LinkIo::Udp(UdpSocket::bind(addr).await.map_err(err)?, None)),
+        Endpoint::UdpIn(addr) => Ok(LinkIo::Udp(
+            Arc::new(UdpSocket::bind(addr).await.map_err(err)?),
+            None,
+        )),
         Endpoint::UdpOut(addr) => {
             let local: SocketAddr = if addr.is_ipv4() {
                 "0.0.0.0:0".parse().expect("literal")
@@ -139,7 +144,7 @@ async fn bind(ep: &Endpoint) -> Result<LinkIo, BridgeError> {
                 "[::]:0".parse().expect("literal")
             };
             Ok(LinkIo::Udp(
-                UdpSocket::bind(local).await.map_err(err)?,
+                Arc::new(UdpSocket::bind(local).await.map_err(err)?),
                 Some(*addr),
             ))
         }
@@ -157,36 +162,56 @@ async fn bind(ep: &Endpoint) -> Result<LinkIo, BridgeError> {
 /// peer (the fixed target for udpout, every peer heard within 30 s for udpin).
 async fn run_link(
     id: LinkId,
-    sock: UdpSocket,
+    sock: Arc<UdpSocket>,
     target: Option<SocketAddr>,
     to_router: mpsc::Sender<Received>,
     mut outbound: mpsc::Receiver<Arc<Vec<u8>>>,
-    latency: Arc<Latency>,
+    (pose_rx, latency): (Arc<PoseMark>, Arc<Latency>),
+    boats: Vec<(u8, mpsc::Sender<Frame>)>,
 ) {
     let mut peers: HashMap<SocketAddr, Instant> = HashMap::new();
-    let mut buf = vec![0u8; 65536];
-    // When the last pose datagram arrived, until its setpoint goes out (super::latency).
-    let mut pose_rx: Option<Instant> = None;
     loop {
         tokio::select! {
-            r = sock.recv_from(&mut buf) => match r {
-                Ok((n, from)) => {
+            r = sock.readable() => {
+                if let Err(e) = r {
+                    debug!(link = id, "readable: {e}");
+                    continue;
+                }
+                // The datagrams queued (at most 64, then the other branch gets its turn), read
+                // into the thread's buffer (not one 64 KiB buffer per link: 64 MB at 1000
+                // boats) and parsed before anything is awaited.
+                for _ in 0..64 {
+                    let Some((from, frames)) = recv_parsed(&sock, id) else { break };
                     let now = Instant::now();
                     // udpout sends to its fixed target: no peer map to keep (one insert per
                     // datagram saved at scale).
                     if target.is_none() {
                         peers.insert(from, now);
                     }
-                    let frames = parse_datagram(&buf[..n]);
+                    // When the last pose datagram arrived, until its setpoint goes out.
                     if frames.iter().any(|f| is_pose(f.msgid)) {
-                        pose_rx = Some(now);
+                        pose_rx.mark(now);
                     }
+                    // The link's boats' frames straight to their tasks when the router has
+                    // nothing to do with them (no ground station, .tlog or key: `boats` is
+                    // empty otherwise); the rest (other system ids) to the router, which drops
+                    // them.
+                    let frames = if boats.is_empty() {
+                        frames
+                    } else {
+                        let mut rest = Vec::new();
+                        for f in frames {
+                            match boats.iter().find(|(sysid, _)| *sysid == f.sysid) {
+                                Some((_, tx)) => { let _ = tx.try_send(f); }
+                                None => rest.push(f),
+                            }
+                        }
+                        rest
+                    };
                     if !frames.is_empty() && to_router.send(Received { link: id, frames }).await.is_err() {
-                        break;
+                        return;
                     }
                 }
-                // Transient on UDP (e.g. ICMP port unreachable surfaced by the OS): carry on.
-                Err(e) => debug!(link = id, "recv: {e}"),
             },
             b = outbound.recv() => {
                 let Some(bytes) = b else { break };
@@ -195,8 +220,8 @@ async fn run_link(
                         debug!(link = id, "send to {t}: {e}");
                     }
                     if frame_msgid(&bytes).is_some_and(is_setpoint) {
-                        if let Some(t0) = pose_rx.take() {
-                            latency.record(t0.elapsed());
+                        if let Some(d) = pose_rx.take() {
+                            latency.record(d);
                         }
                     }
                 } else {
@@ -211,6 +236,28 @@ async fn run_link(
             }
         }
     }
+}
+
+thread_local! {
+    /// One receive buffer per runtime thread, shared by the links it runs.
+    static RECV_BUF: std::cell::RefCell<Vec<u8>> = std::cell::RefCell::new(vec![0u8; 65_536]);
+}
+
+/// One datagram from `sock` if one is queued, parsed; `None` when none is (or on an error:
+/// transient on UDP, e.g. ICMP port unreachable surfaced by the OS).
+fn recv_parsed(sock: &UdpSocket, id: LinkId) -> Option<(SocketAddr, Vec<Frame>)> {
+    RECV_BUF.with(|b| {
+        let mut buf = b.borrow_mut();
+        match sock.try_recv_from(&mut buf) {
+            Ok((n, from)) => Some((from, parse_datagram(&buf[..n]))),
+            Err(e) => {
+                if e.kind() != std::io::ErrorKind::WouldBlock {
+                    debug!(link = id, "recv: {e}");
+                }
+                None
+            }
+        }
+    })
 }
 
 /// Stream-rate requests (the bridge sets GLOBAL_POSITION_INT 33, LOCAL_POSITION_NED 32 and
@@ -242,7 +289,8 @@ struct Router {
     bridge_cmds: mpsc::Sender<Frame>,
     tlog: Option<Tlog>,
     bridge_sysid: u8,
-    seq: u8,
+    /// The bridge's sequence number, shared with the boats that send directly.
+    seq: Arc<AtomicU8>,
     /// With a signing key: signs every frame the bridge makes, once per link.
     signer: Option<Signer>,
     /// Last forward to the ground stations of each high-rate (sysid, msgid).
@@ -319,8 +367,8 @@ impl Router {
             self.outgoing_signed(o);
             return;
         }
-        let bytes = Arc::new(encode(self.bridge_sysid, BRIDGE_COMPID, self.seq, &o.msg));
-        self.seq = self.seq.wrapping_add(1);
+        let seq = self.seq.fetch_add(1, Ordering::Relaxed);
+        let bytes = Arc::new(encode(self.bridge_sysid, BRIDGE_COMPID, seq, &o.msg));
         self.log(&bytes);
         let links = match o.dest {
             Dest::Link(l) => vec![l],
@@ -338,8 +386,7 @@ impl Router {
         let Some(mut signer) = self.signer.take() else {
             return;
         };
-        let seq = self.seq;
-        self.seq = self.seq.wrapping_add(1);
+        let seq = self.seq.fetch_add(1, Ordering::Relaxed);
         let links = match o.dest {
             Dest::Link(l) => vec![l],
             Dest::Gcs => self.table.links(LinkRole::Gcs),
@@ -429,6 +476,28 @@ pub async fn start(
         .clone()
         .map(|k| Arc::new(std::sync::Mutex::new(SigningState::new(k))));
     let latency = Arc::new(Latency::default());
+    let seq = Arc::new(AtomicU8::new(0));
+    // Boats whose link is a udpout socket send on it themselves when the router would add
+    // nothing (no key to sign with, no .tlog to write): DirectOut, one hop instead of three.
+    let direct_ok = settings.signing_key.is_none() && settings.tlog.is_none();
+    let mut direct: Vec<Option<DirectOut>> = vec![None; endpoints.len()];
+    // Frames from a boat, to its task.
+    let (boat_frame_txs, boat_frame_rxs): (Vec<_>, Vec<_>) =
+        (0..n).map(|_| mpsc::channel::<Frame>(4096)).unzip();
+    // ... straight from the link when the router has nothing to do with them: no ground
+    // station to forward to, no .tlog, no key to check (else the router delivers them).
+    let deliver_direct = direct_ok && settings.gcs.is_empty();
+    let link_boats = |id: LinkId| -> Vec<(u8, mpsc::Sender<Frame>)> {
+        if !deliver_direct {
+            return Vec::new();
+        }
+        settings
+            .boats
+            .iter()
+            .filter(|b| boat_link[b.index] == id && local_boat.is_none_or(|k| k == b.index))
+            .map(|b| (b.sysid, boat_frame_txs[b.index].clone()))
+            .collect()
+    };
     let mut link_tasks = Vec::new();
     for (id, io) in sockets.into_iter().enumerate() {
         let (tx, rx) = mpsc::channel(4096);
@@ -443,14 +512,27 @@ pub async fn start(
             None => rx_tx.clone(),
         };
         link_tasks.push(AbortOnDrop(match io {
-            LinkIo::Udp(sock, target) => tokio::spawn(run_link(
-                id,
-                sock,
-                target,
-                to_router,
-                rx,
-                Arc::clone(&latency),
-            )),
+            LinkIo::Udp(sock, target) => {
+                let pose = Arc::new(PoseMark::default());
+                if let (true, true, Some(t)) = (direct_ok, id < n_boat_links, target) {
+                    direct[id] = Some(DirectOut {
+                        sock: Arc::clone(&sock),
+                        target: t,
+                        seq: Arc::clone(&seq),
+                        pose: Arc::clone(&pose),
+                        latency: Arc::clone(&latency),
+                    });
+                }
+                tokio::spawn(run_link(
+                    id,
+                    sock,
+                    target,
+                    to_router,
+                    rx,
+                    (pose, Arc::clone(&latency)),
+                    link_boats(id),
+                ))
+            }
             LinkIo::Tcp(addr) => tokio::spawn(run_tcp_link(id, addr, to_router, rx)),
             LinkIo::Serial { path, baud } => {
                 tokio::spawn(run_serial_link(id, path, baud, to_router, rx))
@@ -489,21 +571,19 @@ pub async fn start(
         loop_delay_s: settings.loop_delay_s,
         leader: Arc::new(settings.leader.clone()),
         start_delay_s: settings.start_delay_s,
-        snapshots: snapshots.clone(),
+        // Shared, not copied per boat: 40 KB a boat at 1000 boats.
+        snapshots: snapshots.clone().into(),
         mus: settings.boats.iter().map(|b| b.mu).collect(),
         lockstep: settings.lockstep,
         published: Arc::new(tokio::sync::Notify::new()),
         set_params: settings.set_params.clone(),
         safety: settings.safety,
     };
-    let mut boat_frame_txs = Vec::new();
     let mut boat_cmd_txs = Vec::new();
     let mut boat_tasks = Vec::new();
     let mut remote_snap_txs = Vec::new();
-    for (b, snap_tx) in settings.boats.iter().zip(snap_txs) {
-        let (ftx, frx) = mpsc::channel(4096);
+    for ((b, snap_tx), frx) in settings.boats.iter().zip(snap_txs).zip(boat_frame_rxs) {
         let (ctx_tx, crx) = mpsc::channel(64);
-        boat_frame_txs.push(ftx);
         if local_boat.is_some_and(|k| k != b.index) {
             // Another instance's boat: its snapshot is written by the peer task.
             remote_snap_txs.push(Some(snap_tx));
@@ -514,7 +594,7 @@ pub async fn start(
         boat_tasks.push(AbortOnDrop(tokio::spawn(run_boat(
             b.clone(),
             ctx.clone(),
-            boat_link[b.index],
+            (boat_link[b.index], direct[boat_link[b.index]].clone()),
             frx,
             crx,
             out_tx.clone(),
@@ -562,7 +642,7 @@ pub async fn start(
         bridge_cmds: bridge_cmd_tx,
         tlog,
         bridge_sysid: settings.bridge_sysid,
-        seq: 0,
+        seq,
         signer: settings.signing_key.clone().map(Signer::new),
         gcs_decimate: HashMap::new(),
     };
@@ -782,19 +862,25 @@ impl Coordinator {
     }
 
     async fn named_values(&self) {
+        // Nobody to read them (five per boat and tick: 25,000 a second at 1000 boats and 5 Hz).
+        if self.s.gcs.is_empty() && self.s.tlog.is_none() {
+            return;
+        }
         for (i, s) in self.snaps.iter().enumerate() {
-            let s = s.borrow().clone();
-            if s.steps == 0 {
+            let (steps, t_ms, values) = {
+                let s = s.borrow();
+                let values = [
+                    ("blf", s.blf_ratio),
+                    ("err", s.tracking_error_m),
+                    ("fu", s.tau[0]),
+                    ("fv", s.tau[1]),
+                    ("fr", s.tau[2]),
+                ];
+                (s.steps, s.time_boot_ms, values)
+            };
+            if steps == 0 {
                 continue;
             }
-            let t_ms = s.time_boot_ms;
-            let values = [
-                ("blf", s.blf_ratio),
-                ("err", s.tracking_error_m),
-                ("fu", s.tau[0]),
-                ("fv", s.tau[1]),
-                ("fr", s.tau[2]),
-            ];
             for (name, v) in values {
                 self.send(
                     Dest::Gcs,
@@ -925,28 +1011,33 @@ impl Coordinator {
                 }
                 f = bridge_cmds.recv() => if let Some(f) = f { self.bridge_command(&f).await },
                 _ = poll.tick() => {
-                    let snaps: Vec<BoatSnapshot> = self.snaps.iter().map(|s| s.borrow().clone()).collect();
-                    let all_ready = snaps.iter().all(|s| matches!(s.phase, Phase::Ready | Phase::Engaged));
+                    // Read in place (no copy of a thousand snapshots 50 times a second); the
+                    // borrows end before anything is awaited.
+                    let every = |f: &dyn Fn(&BoatSnapshot) -> bool| self.snaps.iter().all(|s| f(&s.borrow()));
+                    let all_ready = every(&|s| matches!(s.phase, Phase::Ready | Phase::Engaged));
+                    let all_driving = every(&|s| s.driving_ready);
+                    let held = self.snaps.iter().position(|s| matches!(s.borrow().phase, Phase::Held(HoldReason::Stale | HoldReason::Controller(_) | HoldReason::CannotRejoin(_) | HoldReason::BadTelemetry(_))));
+                    // Distributed mode: this instance's boat only (another may be gone).
+                    let local = self.s.distributed.as_ref().map(|d| d.boat);
+                    let limit_reached = self.s.stop_after_s.is_some_and(|limit| {
+                        self.snaps.iter().enumerate()
+                            .filter(|(i, _)| local.is_none_or(|k| k == *i))
+                            .all(|(_, s)| s.borrow().leader_t_s.is_some_and(|t| t >= limit))
+                    });
                     if self.s.arm && !self.engaged && !self.stop_held && all_ready {
                         self.engage().await;
                     }
-                    if self.engaged && !self.started && snaps.iter().all(|s| s.driving_ready) {
+                    if self.engaged && !self.started && all_driving {
                         self.start().await;
                     }
-                    let held = snaps.iter().position(|s| matches!(s.phase, Phase::Held(HoldReason::Stale | HoldReason::Controller(_) | HoldReason::CannotRejoin(_) | HoldReason::BadTelemetry(_))));
                     if let Some(h) = held {
                         if self.s.on_boat_lost == OnBoatLost::Stop && !self.stop_held {
                             self.stop_held = true;
                             self.hold_all(&format!("boat {} failsafe: every boat stops", h + 1)).await;
                         }
                     }
-                    if let Some(limit) = self.s.stop_after_s {
-                        // Distributed mode: this instance's boat only (another may be gone).
-                        let local = self.s.distributed.as_ref().map(|d| d.boat);
-                        let mine = snaps.iter().enumerate().filter(|(i, _)| local.is_none_or(|k| k == *i));
-                        if mine.map(|(_, s)| s).all(|s| s.leader_t_s.is_some_and(|t| t >= limit)) {
-                            return Ok(());
-                        }
+                    if limit_reached {
+                        return Ok(());
                     }
                 }
             }

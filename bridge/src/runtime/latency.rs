@@ -11,6 +11,45 @@ use std::fmt::Write as _;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
+/// The instant a link's last pose datagram was received, until a setpoint takes it: written
+/// by the link's task, taken by whoever sends the setpoint (the link task, or a boat task
+/// sending on the socket directly). Lock-free, so both may run on different threads.
+#[derive(Debug)]
+pub struct PoseMark {
+    base: std::time::Instant,
+    /// Nanoseconds after `base`, plus one; 0: no pose waiting.
+    at_ns: AtomicU64,
+}
+
+impl Default for PoseMark {
+    fn default() -> Self {
+        Self {
+            base: std::time::Instant::now(),
+            at_ns: AtomicU64::new(0),
+        }
+    }
+}
+
+impl PoseMark {
+    /// A pose datagram came in at `now`.
+    pub fn mark(&self, now: std::time::Instant) {
+        let ns = now.saturating_duration_since(self.base).as_nanos() as u64;
+        self.at_ns.store(ns + 1, Ordering::Relaxed);
+    }
+
+    /// A setpoint went out: the time since the pose it answers, if one was waiting.
+    pub fn take(&self) -> Option<Duration> {
+        match self.at_ns.swap(0, Ordering::Relaxed) {
+            0 => None,
+            ns => Some(
+                self.base
+                    .elapsed()
+                    .saturating_sub(Duration::from_nanos(ns - 1)),
+            ),
+        }
+    }
+}
+
 /// Resolution of the linear part (ns).
 const UNIT_NS: u64 = 100;
 /// Sub-buckets per octave past the linear part.
@@ -190,6 +229,21 @@ pub fn is_setpoint(msgid: u32) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_pose_mark_is_taken_once() {
+        let m = PoseMark::default();
+        assert_eq!(m.take(), None);
+        let t0 = std::time::Instant::now();
+        m.mark(t0);
+        std::thread::sleep(Duration::from_millis(2));
+        let d = m.take().expect("a pose was waiting");
+        assert!(
+            d >= Duration::from_millis(2) && d < Duration::from_secs(1),
+            "{d:?}"
+        );
+        assert_eq!(m.take(), None, "one setpoint per pose");
+    }
 
     #[test]
     fn buckets_are_monotone_and_tight() {

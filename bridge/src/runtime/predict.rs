@@ -24,6 +24,8 @@ pub struct Predictor {
     mbar_inv: Mat3,
     sent: VecDeque<(f64, Vec3)>,
     last_pose: Option<(f64, Vec3)>,
+    /// Vehicle time (ms) of the ATTITUDE whose heading the last pose stepped on had.
+    heading_ms: Option<u32>,
 }
 
 impl Predictor {
@@ -34,6 +36,7 @@ impl Predictor {
             mbar_inv: mbar.try_inverse().unwrap_or_else(Mat3::zeros),
             sent: VecDeque::with_capacity(HISTORY),
             last_pose: None,
+            heading_ms: None,
         }
     }
 
@@ -41,6 +44,20 @@ impl Predictor {
     pub fn reset(&mut self) {
         self.sent.clear();
         self.last_pose = None;
+        self.heading_ms = None;
+    }
+
+    /// The ATTITUDE (its `time_boot_ms`) the heading of the pose just stepped on came from.
+    pub fn set_heading_ms(&mut self, t_ms: Option<u32>) {
+        self.heading_ms = t_ms;
+    }
+
+    /// Whether a pose with the heading of the ATTITUDE of `t_ms` reuses the last stepped
+    /// pose's heading (its own ATTITUDE was lost): through the two-pose velocity a heading
+    /// that stands still for a period and then jumps is a yaw rate error times the delay.
+    #[must_use]
+    pub fn heading_reused(&self, t_ms: Option<u32>) -> bool {
+        t_ms.is_some() && t_ms == self.heading_ms
     }
 
     /// A force sent for the pose of leader time `t_s`.
@@ -138,5 +155,16 @@ mod tests {
         let want = 0.5 * (2.0 / 25.8) * 0.01;
         assert!((got.x - want).abs() < 1e-6, "{} vs {want}", got.x);
         assert!(got.y.abs() < 1e-15 && got.z.abs() < 1e-15);
+    }
+
+    #[test]
+    fn a_heading_is_reused_only_if_the_last_stepped_pose_had_it() {
+        let mut p = predictor();
+        assert!(!p.heading_reused(Some(100)));
+        p.set_heading_ms(Some(100));
+        assert!(p.heading_reused(Some(100)));
+        assert!(!p.heading_reused(Some(120)) && !p.heading_reused(None));
+        p.reset();
+        assert!(!p.heading_reused(Some(100)));
     }
 }
