@@ -6,11 +6,19 @@
 //!   with spacing `s` (default 2 m: wider than the position barrier k_b = 0.6 m and than the
 //!   paper's 1.2 m between neighbouring slots). Offsets are in the earth frame, as the paper's
 //!   mu_i (Eq. 45: z1_i = sum_j a_ij (eta_i - eta_j - mu_i + mu_j) + a_i0 (eta_i - eta_d - mu_i)).
-//! - Graph (assumption A1): the first row hears the leader; every boat hears up to `D` boats
-//!   *earlier* in lattice order, nearest first (the boat ahead, the one to the left, then the
-//!   diagonals ...). Every boat past the first row hears the boat straight ahead, which exists
+//! - Graph (assumption A1): every boat hears up to `D` boats *earlier* in lattice order,
+//!   nearest first (the boat ahead, the one to the left, then the diagonals ...), and by default
+//!   the (virtual) leader too (`--leader every`); with `--leader first-row` only the first row
+//!   hears it. Then every boat past the first row hears the boat straight ahead, which exists
 //!   because every row but the last is full, so by induction on rows every boat is reachable
 //!   from the leader. Edges only point back in lattice order, so the graph is acyclic.
+//!   Why every boat hears the leader by default: the leader is virtual, computed by the bridge
+//!   for every boat anyway, so hearing it costs no link; and with poses at 20 Hz the law does
+//!   not keep a deep chain inside the barrier: in process (bridge/tests/scale_sampling.rs), a
+//!   1000-boat lattice (32 rows) with only the first row hearing the leader breaks the x barrier
+//!   at 15.7 s with poses every 20 ms and at 12.1 s every 50 ms (it holds at 1 and 5 ms), the
+//!   error growing row by row; with every boat hearing the leader it holds at 50 ms (blf max
+//!   0.48). docs/performance.md, "At scale".
 //! - Initial poses: the slot at the leader's start eta_d(0) + mu_i plus a fixed perturbation
 //!   e_i with |e_i,l| <= delta_l = k_b,l / (2 (1 + 2D)). Then |z1_i,l| <= (a_i0 + 2 D) delta_l
 //!   < k_b,l / 2: every boat starts well inside the barrier set (Assumption A5).
@@ -69,6 +77,17 @@ pub struct ScaleParams {
     pub relay_first: usize,
     /// Port of the relay for boat 1.
     pub relay_port: u16,
+    /// Which boats hear the leader.
+    pub leader: LeaderAccess,
+}
+
+/// Which boats of the lattice hear the (virtual) leader.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LeaderAccess {
+    /// Every boat (no link needed: the bridge computes the leader for every boat).
+    Every,
+    /// Only the first row: the others follow through the chain of rows ahead.
+    FirstRow,
 }
 
 impl Default for ScaleParams {
@@ -82,6 +101,7 @@ impl Default for ScaleParams {
             sim_port: 14560,
             relay_first: 0,
             relay_port: 24560,
+            leader: LeaderAccess::Every,
         }
     }
 }
@@ -234,7 +254,8 @@ pub fn lattice(
         s.offsets.push(mu);
         s.initial.push(initial);
         s.hears.push(hears);
-        s.hears_leader.push(r == 0);
+        s.hears_leader
+            .push(r == 0 || p.leader == LeaderAccess::Every);
         s.sysids.push(sysid_for(i));
         let endpoint = if i < p.relay_first {
             format!(
@@ -340,6 +361,9 @@ pub struct ScaleConfigArgs {
     /// `latency-probe --listen` port of boat 1.
     #[arg(long, default_value_t = 24560)]
     pub relay_port: u16,
+    /// Which boats hear the virtual leader: `every` (default) or `first-row`.
+    #[arg(long, value_enum, default_value_t = LeaderAccess::Every)]
+    pub leader: LeaderAccess,
 }
 
 /// Run `flotilla scale-config`: the config on stdout, checked by the config's own validation.
@@ -356,6 +380,7 @@ pub fn run_scale_config(args: ScaleConfigArgs) -> anyhow::Result<()> {
         sim_port: args.sim_port,
         relay_first: args.relay_first,
         relay_port: args.relay_port,
+        leader: args.leader,
     };
     let text = config_text(&p)?;
     Config::from_toml_str(&text, "scale-config (generated)")

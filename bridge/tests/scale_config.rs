@@ -8,12 +8,17 @@ use std::collections::{BTreeSet, VecDeque};
 use flotilla::config::{first_errors, Config};
 use flotilla::control::Vec3;
 use flotilla::runtime::cli::settings_from_config;
-use flotilla::scale::{config_text, lattice, max_in_degree, ScaleError, ScaleParams, SYSID_CYCLE};
+use flotilla::scale::{
+    config_text, lattice, max_in_degree, LeaderAccess, ScaleError, ScaleParams, SYSID_CYCLE,
+};
 
+/// Only the first row hearing the leader: the graph the checks below find hardest (the
+/// default, every boat hearing it, is checked in `scale_every_boat_hears_the_leader_by_default`).
 fn params(boats: usize, degree: usize) -> ScaleParams {
     ScaleParams {
         boats,
         degree,
+        leader: LeaderAccess::FirstRow,
         ..ScaleParams::default()
     }
 }
@@ -209,4 +214,37 @@ fn scale_relay_boats_point_at_the_relay() {
             "udpout:127.0.0.1:14564"
         ]
     );
+}
+
+#[test]
+fn scale_every_boat_hears_the_leader_by_default() {
+    let p = ScaleParams {
+        boats: 1000,
+        degree: 2,
+        ..ScaleParams::default()
+    };
+    let cfg = Config::from_toml_str(&config_text(&p).expect("generated"), "scale").expect("valid");
+    assert!(cfg.boats.iter().all(|b| b.hears_leader));
+    assert_eq!(
+        max_in_degree(&cfg.graph),
+        2,
+        "boats still hear up to D boats"
+    );
+    // With the leader term the initial z1 is still inside half the barrier (A5).
+    let etas: Vec<Vec3> = cfg
+        .boats
+        .iter()
+        .map(|b| b.initial.expect("initial"))
+        .collect();
+    let offsets: Vec<Vec3> = cfg.boats.iter().map(|b| b.offset).collect();
+    let eta_d = cfg.leader.sample(0.0).eta_d;
+    let k_b = cfg.controller.gains.k_b;
+    for (i, z1) in first_errors(&cfg.graph, &etas, &offsets, &eta_d)
+        .iter()
+        .enumerate()
+    {
+        for l in 0..3 {
+            assert!(z1[l].abs() < k_b[l] / 2.0, "boat {i} axis {l}: {}", z1[l]);
+        }
+    }
 }

@@ -6,12 +6,15 @@
 //!
 //! ```text
 //! cargo build --release -p flotilla --bin flotilla
-//! target/release/flotilla scale-config --boats 300 --degree 2 > out/s300.toml
-//! SS_CONFIG=out/s300.toml SS_POSE_MS=50 cargo test --release -p flotilla --test scale_sampling \
+//! target/release/flotilla scale-config --boats 1000 --degree 2 --leader first-row > out/s.toml
+//! SS_CONFIG=out/s.toml SS_POSE_MS=50 cargo test --release -p flotilla --test scale_sampling \
 //!   -- --ignored --nocapture
 //! ```
 //!
 //! It prints the barrier ratio max per lattice row and where the barrier broke, if it did.
+//! Measured 2026-12-14 (1000 boats, D = 2, 40 s): first row hearing the leader, poses every 1
+//! or 5 ms: kept (0.41); every 20 ms: broken at 15.7 s (row 29, x); every 50 ms: broken at
+//! 12.1 s (row 15, x). Every boat hearing the leader (the default): kept at 20 and 50 ms (0.48).
 
 use flotilla::config::Config;
 use flotilla::control::{Swarm, Vec3};
