@@ -24,8 +24,39 @@ fn params(boats: usize, degree: usize) -> ScaleParams {
 }
 
 fn generated(boats: usize, degree: usize) -> Config {
-    let text = config_text(&params(boats, degree)).expect("generated");
-    Config::from_toml_str(&text, "scale").unwrap_or_else(|e| panic!("N={boats} D={degree}: {e}"))
+    generated_with(&params(boats, degree))
+}
+
+fn generated_with(p: &ScaleParams) -> Config {
+    let text = config_text(p).expect("generated");
+    Config::from_toml_str(&text, "scale")
+        .unwrap_or_else(|e| panic!("N={} D={}: {e}", p.boats, p.degree))
+}
+
+/// Every boat's z1 at t = 0 is inside half its barrier (A5).
+fn assert_initial_inside_half_the_barrier(cfg: &Config) {
+    let etas: Vec<Vec3> = cfg
+        .boats
+        .iter()
+        .map(|b| b.initial.expect("initial"))
+        .collect();
+    let offsets: Vec<Vec3> = cfg.boats.iter().map(|b| b.offset).collect();
+    let eta_d = cfg.leader.sample(0.0).eta_d;
+    let k_b = cfg.controller.gains.k_b;
+    for (i, z1) in first_errors(&cfg.graph, &etas, &offsets, &eta_d)
+        .iter()
+        .enumerate()
+    {
+        for l in 0..3 {
+            assert!(
+                z1[l].abs() < 0.5 * k_b[l],
+                "N={} boat {i} axis {l}: |z1| = {} >= k_b / 2 = {}",
+                cfg.boats.len(),
+                z1[l].abs(),
+                0.5 * k_b[l]
+            );
+        }
+    }
 }
 
 /// Boats reached from the leader along "i hears j" edges (information flows j -> i).
@@ -101,27 +132,8 @@ fn scale_degree_is_used_when_the_lattice_allows_it() {
 fn scale_initial_state_is_inside_half_the_barrier() {
     for &(n, d) in &[(10usize, 1usize), (100, 2), (1000, 4), (200, 12)] {
         let cfg = generated(n, d);
-        let etas: Vec<Vec3> = cfg
-            .boats
-            .iter()
-            .map(|b| b.initial.expect("initial"))
-            .collect();
-        let offsets: Vec<Vec3> = cfg.boats.iter().map(|b| b.offset).collect();
-        let eta_d = cfg.leader.sample(0.0).eta_d;
+        assert_initial_inside_half_the_barrier(&cfg);
         let k_b = cfg.controller.gains.k_b;
-        for (i, z1) in first_errors(&cfg.graph, &etas, &offsets, &eta_d)
-            .iter()
-            .enumerate()
-        {
-            for l in 0..3 {
-                assert!(
-                    z1[l].abs() < 0.5 * k_b[l],
-                    "N={n} D={d} boat {i} axis {l}: |z1| = {} >= k_b / 2 = {}",
-                    z1[l].abs(),
-                    0.5 * k_b[l]
-                );
-            }
-        }
         // Slots are farther apart than the barrier and the paper's 1.2 m.
         let s = lattice(&params(n, d), [k_b.x, k_b.y, k_b.z], [0.0; 3]).expect("lattice");
         for i in 1..n.min(50) {
@@ -218,12 +230,11 @@ fn scale_relay_boats_point_at_the_relay() {
 
 #[test]
 fn scale_every_boat_hears_the_leader_by_default() {
-    let p = ScaleParams {
+    let cfg = generated_with(&ScaleParams {
         boats: 1000,
         degree: 2,
         ..ScaleParams::default()
-    };
-    let cfg = Config::from_toml_str(&config_text(&p).expect("generated"), "scale").expect("valid");
+    });
     assert!(cfg.boats.iter().all(|b| b.hears_leader));
     assert_eq!(
         max_in_degree(&cfg.graph),
@@ -231,20 +242,5 @@ fn scale_every_boat_hears_the_leader_by_default() {
         "boats still hear up to D boats"
     );
     // With the leader term the initial z1 is still inside half the barrier (A5).
-    let etas: Vec<Vec3> = cfg
-        .boats
-        .iter()
-        .map(|b| b.initial.expect("initial"))
-        .collect();
-    let offsets: Vec<Vec3> = cfg.boats.iter().map(|b| b.offset).collect();
-    let eta_d = cfg.leader.sample(0.0).eta_d;
-    let k_b = cfg.controller.gains.k_b;
-    for (i, z1) in first_errors(&cfg.graph, &etas, &offsets, &eta_d)
-        .iter()
-        .enumerate()
-    {
-        for l in 0..3 {
-            assert!(z1[l].abs() < k_b[l] / 2.0, "boat {i} axis {l}: {}", z1[l]);
-        }
-    }
+    assert_initial_inside_half_the_barrier(&cfg);
 }

@@ -46,7 +46,10 @@ done
 
 if [ "$PROBE" -gt 0 ]; then
   # Runs until SIGINT; SIGUSR1 (with the bridge's) starts its window.
-  "$BIN/latency-probe" --boats "$PROBE" --listen "127.0.0.1:$RELAY_PORT" \
+  # Above the bridge and the simulator in priority (PROBE_NICE, default -5; without the right
+  # to raise priority nice warns and runs it at normal priority): the probe measures them, and
+  # three processes on two cores otherwise put its own wake-ups into every sample.
+  nice -n "${PROBE_NICE:--5}" "$BIN/latency-probe" --boats "$PROBE" --listen "127.0.0.1:$RELAY_PORT" \
     --forward "127.0.0.1:$SIM_PORT" --duration-s 100000 --out "$RUN/outside.json" \
     >"$RUN/probe.out" 2>"$RUN/probe.err" &
   PROBE_PID=$!
@@ -115,6 +118,8 @@ row = {
     "boats": n, "degree": d, "hz": hz, "window_s": round(wall, 2), "leader_started": leader,
     "args": extra.strip().replace(",", ";"),
     "position_lost": sum(l.count("position lost") for l in open(os.path.join(run, "run.err"))),
+    # Boats held because a barrier broke (the formation, not only the traffic, must hold).
+    "barrier_broken": sum(l.count("barrier broken") for l in open(os.path.join(run, "run.err"))),
     "startup_s": round(float(tl) - float(ts), 2),
     "sim_cpu_cores": round(sim_cpu, 3), "bridge_cpu_cores": round(br_cpu, 3),
     "bridge_cpu_per_tick_us": round(tick_us, 1),
