@@ -16,7 +16,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::fmt;
 use std::path::Path;
 
-use flotilla_sim::physics::{Damping, Disturbance, VesselParams};
+use flotilla_sim::physics::{Damping, Disturbance, Vessel, VesselParams, VesselState};
 use nalgebra::{Matrix3, Vector3};
 use serde::Deserialize;
 
@@ -832,6 +832,21 @@ impl Config {
             tau_max: [t.x, t.y, t.z],
             ..self.vessel
         }
+    }
+
+    /// Boat `i`'s simulated plant, at rest at `eta`.
+    ///
+    /// # Panics
+    /// If `i` is not a boat.
+    #[must_use]
+    pub fn plant_at_rest(&self, i: usize, eta: Vec3) -> Vessel {
+        Vessel::new(
+            self.vessel_params(i),
+            VesselState {
+                eta,
+                nu: Vec3::zeros(),
+            },
+        )
     }
 }
 

@@ -14,7 +14,7 @@ use std::collections::VecDeque;
 use flotilla::config::Config;
 use flotilla::control::{Controller, Neighbour, Reference, Vec3};
 use flotilla::runtime::predict::Predictor;
-use flotilla_sim::physics::{Vessel, VesselState};
+use flotilla_sim::physics::Vessel;
 
 /// `runtime::boat::MAX_ALIGN_S`: the longest a neighbour's pose is moved on (plus the loop delay).
 const MAX_ALIGN_S: f64 = 0.25;
@@ -317,15 +317,7 @@ fn run(link: Link) -> Outcome {
     let cfg = config();
     let n = cfg.boats.len();
     let mut vessels: Vec<Vessel> = (0..n)
-        .map(|i| {
-            Vessel::new(
-                cfg.vessel_params(i),
-                VesselState {
-                    eta: cfg.boats[i].initial.unwrap(),
-                    nu: Vec3::zeros(),
-                },
-            )
-        })
+        .map(|i| cfg.plant_at_rest(i, cfg.boats[i].initial.unwrap()))
         .collect();
     let tau_max: Vec<Vec3> = cfg.boats.iter().map(|b| b.tau_max).collect();
     let sides = (0..n)

@@ -9,7 +9,7 @@ use flotilla::config::Config;
 use flotilla::control::{ControlError, Controller, Neighbour, Vec3};
 use flotilla::runtime::rejoin::{slot_neighbour, Rejoin};
 use flotilla::runtime::telemetry_check::BoatSafety;
-use flotilla_sim::physics::{Vessel, VesselState};
+use flotilla_sim::physics::Vessel;
 
 /// Figures of one run.
 #[derive(Debug)]
@@ -44,15 +44,7 @@ fn run(hold_from_s: f64, hold_s: f64, duration_s: f64) -> Figures {
         )
     };
     let mut vessels: Vec<Vessel> = (0..n)
-        .map(|i| {
-            Vessel::new(
-                cfg.vessel_params(i),
-                VesselState {
-                    eta: cfg.boats[i].initial.unwrap(),
-                    nu: Vec3::zeros(),
-                },
-            )
-        })
+        .map(|i| cfg.plant_at_rest(i, cfg.boats[i].initial.unwrap()))
         .collect();
     let mu: Vec<Vec3> = sp.boats.iter().map(|b| b.mu).collect();
     let mut meas: Vec<Vec3> = vessels.iter().map(|v| wrap(v.state().eta)).collect();

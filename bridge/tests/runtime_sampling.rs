@@ -4,7 +4,7 @@
 
 use flotilla::config::Config;
 use flotilla::control::{Swarm, Vec3};
-use flotilla_sim::physics::{Vessel, VesselState};
+use flotilla_sim::physics::Vessel;
 
 /// Returns (max blf ratio, max position error after 50 s or None, stop time if broken).
 fn run(
@@ -16,15 +16,7 @@ fn run(
     let cfg = Config::paper();
     let n = cfg.boats.len();
     let mut vessels: Vec<Vessel> = (0..n)
-        .map(|i| {
-            Vessel::new(
-                cfg.vessel_params(i),
-                VesselState {
-                    eta: cfg.boats[i].initial.unwrap(),
-                    nu: Vec3::zeros(),
-                },
-            )
-        })
+        .map(|i| cfg.plant_at_rest(i, cfg.boats[i].initial.unwrap()))
         .collect();
     let wrap = |e: Vec3| {
         Vec3::new(

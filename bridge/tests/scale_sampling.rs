@@ -18,7 +18,7 @@
 
 use flotilla::config::Config;
 use flotilla::control::{Swarm, Vec3};
-use flotilla_sim::physics::{Vessel, VesselState};
+use flotilla_sim::physics::Vessel;
 
 #[test]
 #[ignore = "measurement: needs SS_CONFIG (a scale-config file) and SS_POSE_MS"]
@@ -39,13 +39,7 @@ fn lattice_with_sampled_poses() {
             let eta = cfg.boats[i]
                 .initial
                 .expect("scale-config writes initial poses");
-            Vessel::new(
-                cfg.vessel_params(i),
-                VesselState {
-                    eta,
-                    nu: Vec3::zeros(),
-                },
-            )
+            cfg.plant_at_rest(i, eta)
         })
         .collect();
     let poses = |v: &[Vessel]| -> Vec<Vec3> { v.iter().map(|v| v.state().eta).collect() };

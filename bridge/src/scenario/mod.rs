@@ -29,7 +29,7 @@ pub mod trajectory;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use flotilla_sim::physics::{Vessel, VesselState};
+use flotilla_sim::physics::Vessel;
 use nalgebra::Vector3;
 
 pub use metrics::{BoatMetrics, Metrics, MetricsAccumulator, SpecFigures};
@@ -148,17 +148,7 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<RunResult, ScenarioE
     let log_every = ((sc.log_every_s / dt_s).round() as usize).max(1);
     let rows = steps / log_every + 1;
 
-    let mut vessels: Vec<Vessel> = (0..n)
-        .map(|i| {
-            Vessel::new(
-                cfg.vessel_params(i),
-                VesselState {
-                    eta: etas[i],
-                    nu: Vec3::zeros(),
-                },
-            )
-        })
-        .collect();
+    let mut vessels: Vec<Vessel> = (0..n).map(|i| cfg.plant_at_rest(i, etas[i])).collect();
     let mbars: Vec<_> = cfg.boats.iter().map(|b| b.mbar).collect();
     let swarm = Swarm::new(cfg.swarm_params())?;
     let measured = |v: &Vessel| {
