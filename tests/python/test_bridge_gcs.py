@@ -132,17 +132,26 @@ def test_pymavlink_command_reaches_only_the_boat_it_addresses(swarm):
             seen.add(m.get_srcSystem())
     assert seen == {1, 2, 3, 4, 5, 6}, seen
     # MAV_CMD_REQUEST_MESSAGE(AUTOPILOT_VERSION) to boat 4 only. The bridge itself never asks
-    # for AUTOPILOT_VERSION, so only the boat the command reached answers with one.
-    gcs.mav.command_long_send(4, 1, mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0)
-    versions = []
-    deadline = time.monotonic() + 5
+    # for AUTOPILOT_VERSION, so only the boat the command reached answers with one. As a ground
+    # station does (MAVLink command protocol), the command is sent again, with confirmation
+    # counting up, while nothing has answered it within 1 s; at most 5 times. (The boats' ACKs
+    # cannot tell it apart from the bridge's own REQUEST_MESSAGEs, also forwarded here.)
+    versions, sent = [], 0
+    resend_at = time.monotonic()
+    deadline = time.monotonic() + 8
     while time.monotonic() < deadline:
-        m = gcs.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=0.5)
+        now = time.monotonic()
+        if not versions and sent < 5 and now >= resend_at:
+            gcs.mav.command_long_send(4, 1, mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, sent, 148, 0, 0, 0, 0, 0, 0)
+            sent += 1
+            resend_at = now + 1
+        m = gcs.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=0.2)
         if m is not None:
             versions.append(m.get_srcSystem())
-            if len(versions) >= 1 and time.monotonic() > deadline - 4:
-                break
-    assert versions and set(versions) == {4}, versions
+        # Answered: listen 2 s more for any other boat answering too.
+        if versions and now > resend_at + 1:
+            break
+    assert versions and set(versions) == {4}, (sent, versions, bridge.err[-10:])
 
 
 def test_pymavlink_reads_the_demo_tlog_with_every_boats_positions(tmp_path):
@@ -151,7 +160,7 @@ def test_pymavlink_reads_the_demo_tlog_with_every_boats_positions(tmp_path):
                        capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr[-3000:]
     log = mavutil.mavlink_connection(str(out / "demo.tlog"), dialect="ardupilotmega")
-    first, last, count = {}, {}, {}
+    first, last, count, boot_ms = {}, {}, {}, {}
     stamps = []
     while True:
         m = log.recv_match(type=["LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"], blocking=False)
@@ -163,9 +172,16 @@ def test_pymavlink_reads_the_demo_tlog_with_every_boats_positions(tmp_path):
             count[s] = count.get(s, 0) + 1
             first.setdefault(s, (m.x, m.y))
             last[s] = (m.x, m.y)
+            boot_ms.setdefault(s, []).append(m.time_boot_ms)
     assert set(count) == {1, 2, 3, 4, 5, 6}, count
-    # 20 s of leader time at 200 Hz, plus the setup.
-    assert min(count.values()) >= 4000, count
+    # The demo runs in lockstep at 50 Hz: every setpoint moves a boat's clock 20 ms, and each
+    # boat streams one LOCAL_POSITION_NED per step. 20 s of leader time is at least 1000 of
+    # them per boat (a boat's clock also runs while it waits at rest for the others' setup, so
+    # there are more), and no step is missing from the log.
+    assert min(count.values()) >= 1000, count
+    for s, t in boot_ms.items():
+        steps = [b - a for a, b in zip(t, t[1:])]
+        assert all(d == 20 for d in steps), (s, sorted(set(steps)))
     # Boat 1 starts at (1.4, 0.2) and, 20 s into the paper's path, is 2 m north of it.
     assert abs(first[1][0] - 1.4) < 0.05 and abs(first[1][1] - 0.2) < 0.05, first[1]
     assert 2.5 < last[1][0] < 3.9, last[1]
