@@ -131,7 +131,7 @@ fn run(hold_from_s: f64, hold_s: f64, duration_s: f64) -> Figures {
                     &mu[HELD],
                     links.leader_weight,
                     &neigh,
-                    &r.eta_d,
+                    &r,
                     t,
                     safety.rejoin_speed_mps,
                     safety.rejoin_yaw_rate_radps,
@@ -211,4 +211,168 @@ fn held_boat_returns_to_its_slot_within_30s_inside_the_barrier() {
         "every boat's error at the end: {:.4} m",
         f.err_end
     );
+}
+
+/// Figures of a restart run.
+#[derive(Debug)]
+struct RestartFigures {
+    /// Each boat's max blf ratio from the restart on.
+    blf_max: Vec<f64>,
+    /// Each boat's |d0| (m), d0_psi (rad) and length of the return (s).
+    d0: Vec<(f64, f64, f64)>,
+    /// Max error of every boat over the last 10 s.
+    err_end: f64,
+}
+
+/// A simulator restart, in process: at leader time `restart_s` every boat is put back at its
+/// initial pose, at rest (what `flotilla-sim` does when it starts again), and every boat comes
+/// back at once, each with a cold-started controller and its own shift, seeing the others at
+/// their slots until each has rejoined (the e2e `faults_simulator_restart_is_picked_up_again`).
+fn run_restart(restart_s: f64, duration_s: f64) -> RestartFigures {
+    let cfg = Config::paper();
+    let sp = cfg.swarm_params();
+    let n = cfg.boats.len();
+    let wrap = |e: Vec3| {
+        Vec3::new(
+            e.x,
+            e.y,
+            (e.z + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI,
+        )
+    };
+    let initial = |i: usize| cfg.boats[i].initial.unwrap();
+    let mut vessels: Vec<Vessel> = (0..n).map(|i| cfg.plant_at_rest(i, initial(i))).collect();
+    let mu: Vec<Vec3> = sp.boats.iter().map(|b| b.mu).collect();
+    let mut meas: Vec<Vec3> = vessels.iter().map(|v| wrap(v.state().eta)).collect();
+    let new_ctrl = |i: usize, eta: Vec3| {
+        Controller::new(sp.boats[i].params, sp.graph.links(i).clone(), mu[i], eta).unwrap()
+    };
+    let mut ctrl: Vec<Controller> = (0..n).map(|i| new_ctrl(i, meas[i])).collect();
+    let mut nu_hat = vec![Vec3::zeros(); n];
+    let mut stand_in = vec![false; n];
+    let mut tau = vec![Vec3::zeros(); n];
+    let mut rejoin: Vec<Option<Rejoin>> = vec![None; n];
+    let mut first = vec![false; n];
+    let safety = BoatSafety::default();
+    let mut f = RestartFigures {
+        blf_max: vec![0.0; n],
+        d0: vec![(0.0, 0.0, 0.0); n],
+        err_end: 0.0,
+    };
+    let pose_ms = 20;
+    let steps = (duration_s * 1000.0) as u64;
+    for k in 0..steps {
+        let t = k as f64 * 1e-3;
+        if (t - restart_s).abs() < 1e-9 {
+            vessels = (0..n).map(|i| cfg.plant_at_rest(i, initial(i))).collect();
+            tau = vec![Vec3::zeros(); n];
+            nu_hat = vec![Vec3::zeros(); n];
+            stand_in = vec![true; n];
+        }
+        if k % pose_ms == 0 && k > 0 {
+            meas = vessels
+                .iter()
+                .map(|v| {
+                    let e = wrap(v.state().eta);
+                    Vec3::new(e.x, e.y, f64::from(e.z as f32))
+                })
+                .collect();
+            let r = cfg.leader.sample(t);
+            let neighbours = |i: usize| -> Vec<Neighbour> {
+                sp.graph
+                    .links(i)
+                    .neighbours
+                    .iter()
+                    .map(|&(j, w)| {
+                        if stand_in[j] {
+                            slot_neighbour(&r, mu[j], w)
+                        } else {
+                            Neighbour {
+                                eta: meas[j],
+                                nu_hat: nu_hat[j],
+                                mu: mu[j],
+                                weight: w,
+                            }
+                        }
+                    })
+                    .collect()
+            };
+            if (t - restart_s).abs() < 1e-9 {
+                for i in 0..n {
+                    ctrl[i] = new_ctrl(i, meas[i]);
+                    let rj = Rejoin::new(
+                        &meas[i],
+                        &mu[i],
+                        sp.graph.links(i).leader_weight,
+                        &neighbours(i),
+                        &r,
+                        t,
+                        safety.rejoin_speed_mps,
+                        safety.rejoin_yaw_rate_radps,
+                    )
+                    .unwrap();
+                    f.d0[i] = (rj.d0.xy().norm(), rj.d0.z, rj.duration_s);
+                    rejoin[i] = Some(rj);
+                    first[i] = true;
+                }
+            }
+            let mut new_nu = nu_hat.clone();
+            for i in 0..n {
+                let mut neigh = neighbours(i);
+                let seen = match &rejoin[i] {
+                    Some(rj) => rj.apply(t, &r, &mut neigh),
+                    None => r,
+                };
+                let dt = if std::mem::take(&mut first[i]) {
+                    0.0
+                } else {
+                    0.02
+                };
+                let out = ctrl[i]
+                    .step(&meas[i], &neigh, &seen, dt)
+                    .unwrap_or_else(|e| panic!("boat {} at t = {t:.2} s: {e}", i + 1));
+                if t >= restart_s {
+                    f.blf_max[i] = f.blf_max[i].max(out.blf_ratio);
+                }
+                tau[i] = out.tau;
+                new_nu[i] = out.nu_hat;
+            }
+            nu_hat = new_nu;
+            for i in 0..n {
+                if rejoin[i].is_some_and(|rj| rj.done(t)) {
+                    rejoin[i] = None;
+                    stand_in[i] = false;
+                }
+            }
+            if t >= duration_s - 10.0 {
+                for i in 0..n {
+                    f.err_end = f.err_end.max((meas[i] - r.eta_d - mu[i]).xy().norm());
+                }
+            }
+        }
+        for (v, tau) in vessels.iter_mut().zip(&tau) {
+            v.step(tau, 1e-3);
+        }
+    }
+    f
+}
+
+/// A simulator restart at several leader times (the path has turned by then, so the boats
+/// come back 6-12 m and up to 2.4 rad off their slots): every boat returns well inside its
+/// barrier and ends in its slot. The margin is asserted (blf < 0.1, measured at most 0.026):
+/// the earlier return (a smoothstep in every axis over one duration, starting with the path's
+/// velocity step) reached 0.87 and 0.91 on boats 4 and 6 for the restart at 240 s, and broke
+/// a heading barrier end to end (docs/reliability.md, restart).
+#[test]
+fn simulator_restart_every_boat_returns_inside_the_barrier() {
+    for restart_s in [60.0, 120.0, 180.0, 240.0] {
+        let f = run_restart(restart_s, restart_s + 260.0);
+        eprintln!("restart at {restart_s} s: {f:?}");
+        let worst = f.blf_max.iter().copied().fold(0.0, f64::max);
+        assert!(worst < 0.1, "restart at {restart_s} s: blf {:?}", f.blf_max);
+        assert!(
+            f.err_end < 0.02,
+            "restart at {restart_s} s: error at the end {}",
+            f.err_end
+        );
+    }
 }

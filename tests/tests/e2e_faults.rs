@@ -708,9 +708,11 @@ fn faults_3s_cut_holds_within_1s_and_rejoins() {
 /// reboot within 2 s (a boat whose first new sample is of the default 1 Hz streams, 50 setpoints
 /// away in lockstep, took 3.5-3.9 s before the bridge asked for the streams again on a position
 /// timeout), and none is driven before a heartbeat of its new boot shows it armed (driven on the
-/// old boot's `armed`, a disarmed boat stood still until its x barrier broke). docs/reliability.md.
+/// old boot's `armed`, a disarmed boat stood still until its x barrier broke), and every boat
+/// returns inside its barrier (the earlier return broke a heading barrier 1 in 13 runs: a
+/// velocity step at its start and its heading off the slot's for the whole way; see
+/// bridge/tests/runtime_rejoin.rs, `simulator_restart_*`). docs/reliability.md.
 #[test]
-#[ignore = "intermittent: 1 of 13 runs (clean-clone CI, 04:47 UTC): boats 4 and 6, returning 12.35 m and 2.14 rad to their slots, broke their heading barrier (docs/reliability.md)"]
 fn faults_simulator_restart_is_picked_up_again() {
     let _one = serial();
     // Lockstep runs several times faster than wall time: no stop by leader time, SIGINT at

@@ -1357,7 +1357,7 @@ impl Boat {
             &self.s.mu,
             self.s.links.leader_weight,
             neighbours,
-            &reference.eta_d,
+            reference,
             self.leader_t_s,
             safety.rejoin_speed_mps,
             safety.rejoin_yaw_rate_radps,
