@@ -6,7 +6,7 @@
 //! ([`flotilla::runtime::rejoin::Rejoin`]), and is a normal member again once d = 0.
 
 use flotilla::config::Config;
-use flotilla::control::{ControlError, Controller, Neighbour, Vec3};
+use flotilla::control::{BoatLinks, ControlError, Controller, Neighbour, Reference, Vec3};
 use flotilla::runtime::rejoin::{slot_neighbour, Rejoin};
 use flotilla::runtime::telemetry_check::BoatSafety;
 use flotilla_sim::physics::Vessel;
@@ -32,22 +32,51 @@ struct Figures {
 
 const HELD: usize = 2;
 
+/// A boat's pose as its telemetry gives it: heading wrapped into (-pi, pi] and rounded to f32
+/// (ATTITUDE.yaw).
+fn measured(v: &Vessel) -> Vec3 {
+    let e = v.state().eta;
+    let psi = (e.z + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+    Vec3::new(e.x, e.y, f64::from(psi as f32))
+}
+
+/// Boat i's neighbours (`links`) at reference `r`: a stand-in's slot, else its measured pose
+/// and observer velocity.
+fn neighbours_of(
+    links: &BoatLinks,
+    r: &Reference,
+    mu: &[Vec3],
+    stand_in: &[bool],
+    meas: &[Vec3],
+    nu_hat: &[Vec3],
+) -> Vec<Neighbour> {
+    links
+        .neighbours
+        .iter()
+        .map(|&(j, w)| {
+            if stand_in[j] {
+                slot_neighbour(r, mu[j], w)
+            } else {
+                Neighbour {
+                    eta: meas[j],
+                    nu_hat: nu_hat[j],
+                    mu: mu[j],
+                    weight: w,
+                }
+            }
+        })
+        .collect()
+}
+
 fn run(hold_from_s: f64, hold_s: f64, duration_s: f64) -> Figures {
     let cfg = Config::paper();
     let sp = cfg.swarm_params();
     let n = cfg.boats.len();
-    let wrap = |e: Vec3| {
-        Vec3::new(
-            e.x,
-            e.y,
-            (e.z + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI,
-        )
-    };
     let mut vessels: Vec<Vessel> = (0..n)
         .map(|i| cfg.plant_at_rest(i, cfg.boats[i].initial.unwrap()))
         .collect();
     let mu: Vec<Vec3> = sp.boats.iter().map(|b| b.mu).collect();
-    let mut meas: Vec<Vec3> = vessels.iter().map(|v| wrap(v.state().eta)).collect();
+    let mut meas: Vec<Vec3> = vessels.iter().map(measured).collect();
     let mut ctrl: Vec<Option<Controller>> = (0..n)
         .map(|i| {
             Some(
@@ -82,13 +111,7 @@ fn run(hold_from_s: f64, hold_s: f64, duration_s: f64) -> Figures {
     for k in 0..steps {
         let t = k as f64 * 1e-3;
         if k % pose_ms == 0 && k > 0 {
-            meas = vessels
-                .iter()
-                .map(|v| {
-                    let e = wrap(v.state().eta);
-                    Vec3::new(e.x, e.y, f64::from(e.z as f32))
-                })
-                .collect();
+            meas = vessels.iter().map(measured).collect();
             let r = cfg.leader.sample(t);
             if (t - hold_from_s).abs() < 1e-9 {
                 // Boat 3 held: no force, its neighbours use its slot.
@@ -98,23 +121,7 @@ fn run(hold_from_s: f64, hold_s: f64, duration_s: f64) -> Figures {
                 nu_hat[HELD] = Vec3::zeros();
             }
             let neighbours = |i: usize| -> Vec<Neighbour> {
-                sp.graph
-                    .links(i)
-                    .neighbours
-                    .iter()
-                    .map(|&(j, w)| {
-                        if stand_in[j] {
-                            slot_neighbour(&r, mu[j], w)
-                        } else {
-                            Neighbour {
-                                eta: meas[j],
-                                nu_hat: nu_hat[j],
-                                mu: mu[j],
-                                weight: w,
-                            }
-                        }
-                    })
-                    .collect()
+                neighbours_of(sp.graph.links(i), &r, &mu, &stand_in, &meas, &nu_hat)
             };
             if (t - back_s).abs() < 1e-9 {
                 let links = sp.graph.links(HELD).clone();
@@ -232,17 +239,10 @@ fn run_restart(restart_s: f64, duration_s: f64) -> RestartFigures {
     let cfg = Config::paper();
     let sp = cfg.swarm_params();
     let n = cfg.boats.len();
-    let wrap = |e: Vec3| {
-        Vec3::new(
-            e.x,
-            e.y,
-            (e.z + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI,
-        )
-    };
     let initial = |i: usize| cfg.boats[i].initial.unwrap();
     let mut vessels: Vec<Vessel> = (0..n).map(|i| cfg.plant_at_rest(i, initial(i))).collect();
     let mu: Vec<Vec3> = sp.boats.iter().map(|b| b.mu).collect();
-    let mut meas: Vec<Vec3> = vessels.iter().map(|v| wrap(v.state().eta)).collect();
+    let mut meas: Vec<Vec3> = vessels.iter().map(measured).collect();
     let new_ctrl = |i: usize, eta: Vec3| {
         Controller::new(sp.boats[i].params, sp.graph.links(i).clone(), mu[i], eta).unwrap()
     };
@@ -269,32 +269,10 @@ fn run_restart(restart_s: f64, duration_s: f64) -> RestartFigures {
             stand_in = vec![true; n];
         }
         if k % pose_ms == 0 && k > 0 {
-            meas = vessels
-                .iter()
-                .map(|v| {
-                    let e = wrap(v.state().eta);
-                    Vec3::new(e.x, e.y, f64::from(e.z as f32))
-                })
-                .collect();
+            meas = vessels.iter().map(measured).collect();
             let r = cfg.leader.sample(t);
             let neighbours = |i: usize| -> Vec<Neighbour> {
-                sp.graph
-                    .links(i)
-                    .neighbours
-                    .iter()
-                    .map(|&(j, w)| {
-                        if stand_in[j] {
-                            slot_neighbour(&r, mu[j], w)
-                        } else {
-                            Neighbour {
-                                eta: meas[j],
-                                nu_hat: nu_hat[j],
-                                mu: mu[j],
-                                weight: w,
-                            }
-                        }
-                    })
-                    .collect()
+                neighbours_of(sp.graph.links(i), &r, &mu, &stand_in, &meas, &nu_hat)
             };
             if (t - restart_s).abs() < 1e-9 {
                 for i in 0..n {
