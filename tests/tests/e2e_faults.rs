@@ -48,8 +48,14 @@ struct Swarm {
 }
 
 fn offsets(text: &str) -> Vec<[f64; 2]> {
+    pairs(text, "offset")
+}
+
+/// The first two numbers of every `key = [..]` line of a config, in boat order.
+fn pairs(text: &str, key: &str) -> Vec<[f64; 2]> {
+    let prefix = format!("{key} = [");
     text.lines()
-        .filter_map(|l| l.trim_start().strip_prefix("offset = ["))
+        .filter_map(|l| l.trim_start().strip_prefix(prefix.as_str()))
         .map(|r| {
             let v: Vec<f64> = r
                 .split(']')
@@ -712,6 +718,9 @@ fn faults_3s_cut_holds_within_1s_and_rejoins() {
 /// returns inside its barrier (the earlier return broke a heading barrier 1 in 13 runs: a
 /// velocity step at its start and its heading off the slot's for the whole way; see
 /// bridge/tests/runtime_rejoin.rs, `simulator_restart_*`). docs/reliability.md.
+/// How far boat 1 has gone from its start when the simulator restarts, m.
+const RESTART_AWAY_M: f64 = 11.0;
+
 #[test]
 fn faults_simulator_restart_is_picked_up_again() {
     let _one = serial();
@@ -728,7 +737,31 @@ fn faults_simulator_restart_is_picked_up_again() {
         wait_driving(&mut s.gcs, Duration::from_secs(30)),
         "all six boats driven within 30 s"
     );
-    run_for_no_barrier_break(&mut s.gcs, Duration::from_secs(5), &mut texts);
+    // Run until boat 1 is RESTART_AWAY_M from where the simulator starts it (at most 60 s of
+    // wall time): the restart then sends every boat back 11-12 m, turning up to 2 rad (the
+    // returns that broke a heading barrier in CI), however fast lockstep runs on the machine.
+    let start = pairs(&std::fs::read_to_string(&s.sim_cfg).unwrap(), "initial")[0];
+    let (mut away, mut broke) = (0.0f64, None);
+    s.gcs.recv_until(Duration::from_secs(60), |rx| {
+        if let Some(t) = statustext(rx) {
+            if t.contains("held: controller") {
+                broke = Some(t.clone());
+            }
+            texts.push(t);
+        }
+        if let (1, Some(MavMessage::LOCAL_POSITION_NED(p))) = (rx.sysid, &rx.msg) {
+            away = (f64::from(p.x) - start[0]).hypot(f64::from(p.y) - start[1]);
+        }
+        broke.is_some() || away >= RESTART_AWAY_M
+    });
+    assert!(
+        broke.is_none(),
+        "a barrier broke: {broke:?} (texts {texts:?})"
+    );
+    assert!(
+        away >= RESTART_AWAY_M,
+        "boat 1 only {away:.2} m from its start after 60 s"
+    );
     // Texts from here on: a stall of the machine can hold every boat (`position lost`) and
     // rejoin it before the restart, and that `rejoined formation` must not count.
     let before_restart = texts.len();
@@ -827,7 +860,7 @@ fn faults_simulator_restart_is_picked_up_again() {
         assert!(blf < 1.0, "boat {b}: barrier after the restart {blf}");
         let last = after.last().unwrap();
         println!(
-            "restart: boat {b}: error at the end {:.4} m, {span_ms} ms after the restart",
+            "restart: boat {b}: error at the end {:.4} m, {span_ms} ms after the restart, blf max after it {blf:.3}",
             last.err_m
         );
         assert!(
