@@ -709,6 +709,9 @@ fn faults_3s_cut_holds_within_1s_and_rejoins() {
     );
 }
 
+/// How far boat 1 has gone from its start when the simulator restarts, m.
+const RESTART_AWAY_M: f64 = 11.0;
+
 /// (c) The simulator is killed mid-run and a new one started on other ports: the relays are
 /// pointed at it and the bridge sets every boat up again and drives it. Every boat notices the
 /// reboot within 2 s (a boat whose first new sample is of the default 1 Hz streams, 50 setpoints
@@ -718,9 +721,6 @@ fn faults_3s_cut_holds_within_1s_and_rejoins() {
 /// returns inside its barrier (the earlier return broke a heading barrier 1 in 13 runs: a
 /// velocity step at its start and its heading off the slot's for the whole way; see
 /// bridge/tests/runtime_rejoin.rs, `simulator_restart_*`). docs/reliability.md.
-/// How far boat 1 has gone from its start when the simulator restarts, m.
-const RESTART_AWAY_M: f64 = 11.0;
-
 #[test]
 fn faults_simulator_restart_is_picked_up_again() {
     let _one = serial();
@@ -738,8 +738,9 @@ fn faults_simulator_restart_is_picked_up_again() {
         "all six boats driven within 30 s"
     );
     // Run until boat 1 is RESTART_AWAY_M from where the simulator starts it (at most 60 s of
-    // wall time): the restart then sends every boat back 11-12 m, turning up to 2 rad (the
-    // returns that broke a heading barrier in CI), however fast lockstep runs on the machine.
+    // wall time): the restart then sends every boat back about 11 m, turning about 1.5 rad
+    // (measured 11.0-11.1 m; CI once broke a heading barrier on a return of 12.35 m and 2.14
+    // rad), however fast lockstep runs on the machine.
     let start = pairs(&std::fs::read_to_string(&s.sim_cfg).unwrap(), "initial")[0];
     let (mut away, mut broke) = (0.0f64, None);
     s.gcs.recv_until(Duration::from_secs(60), |rx| {
