@@ -1,6 +1,6 @@
 //! Criterion benchmarks of the control core: one `Controller::step` of one boat (target < 1 us)
 //! and the paper's full 400 s six-boat scenario in process with the Cybership II model at
-//! dt = 1 ms (target < 0.5 s in release).
+//! dt = 1 ms (target < 0.5 s in release), on one thread and on two.
 //!
 //! `cargo bench -p flotilla --bench control`
 
@@ -81,20 +81,29 @@ fn vessel_step(c: &mut Criterion) {
     });
 }
 
-/// The paper scenario exactly as `flotilla simulate --config config/paper.toml` runs it
-/// (stepping, metrics and the trajectory log; no file output).
-fn run_paper_scenario(cfg: &Config) -> f64 {
-    let r = scenario::run(cfg, &RunOptions::default()).expect("paper scenario");
+/// The paper scenario exactly as `flotilla simulate --config config/paper.toml --threads N`
+/// runs it (stepping, metrics and the trajectory log; no file output).
+fn run_paper_scenario(cfg: &Config, threads: usize) -> f64 {
+    let options = RunOptions {
+        threads: Some(threads),
+        ..RunOptions::default()
+    };
+    let r = scenario::run(cfg, &options).expect("paper scenario");
     assert!(r.metrics.completed, "the paper scenario stopped early");
     r.metrics.blf_ratio_max
 }
 
+/// One thread and two (the pipeline of docs/performance.md), one after the other in one run:
+/// read their ratio, not the absolute figures, on a shared machine.
 fn full_scenario(c: &mut Criterion) {
     let mut g = c.benchmark_group("paper_scenario");
     g.sample_size(10);
     let cfg = Config::paper();
     g.bench_function("six_boats_400s_dt_1ms", |b| {
-        b.iter(|| black_box(run_paper_scenario(&cfg)))
+        b.iter(|| black_box(run_paper_scenario(&cfg, 1)))
+    });
+    g.bench_function("six_boats_400s_dt_1ms_two_threads", |b| {
+        b.iter(|| black_box(run_paper_scenario(&cfg, 2)))
     });
     g.finish();
 }

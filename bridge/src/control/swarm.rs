@@ -94,6 +94,20 @@ impl Swarm {
     /// # Errors
     /// [`SwarmError`] if `eta0` does not hold one pose per boat or a pose is not finite.
     pub fn start(&self, eta0: &[Vec3]) -> Result<RunningSwarm, SwarmError> {
+        let all: Vec<usize> = (0..self.len()).collect();
+        self.start_part(eta0, &all)
+    }
+
+    /// Start only the boats `members` (0-based, ascending, distinct), from every boat's first
+    /// measured pose (`eta0` holds one per boat of the swarm). A part steps with
+    /// [`RunningSwarm::step_part`]; parts whose boats hear no boat of a later part can run
+    /// one behind the other on their own threads (`flotilla simulate --threads`), and step
+    /// exactly as the whole swarm would.
+    ///
+    /// # Errors
+    /// [`SwarmError`] if `eta0` does not hold one pose per boat, a pose is not finite or
+    /// `members` is not ascending inside the swarm.
+    pub fn start_part(&self, eta0: &[Vec3], members: &[usize]) -> Result<RunningSwarm, SwarmError> {
         let n = self.len();
         if eta0.len() != n {
             return Err(SwarmError {
@@ -104,9 +118,28 @@ impl Swarm {
                 },
             });
         }
-        let mut controllers = Vec::with_capacity(n);
-        let mut scratch = Vec::with_capacity(n);
-        for (i, b) in self.params.boats.iter().enumerate() {
+        if let Some(w) = members.windows(2).find(|w| w[0] >= w[1]) {
+            return Err(SwarmError {
+                boat: w[1],
+                source: ControlError::BadParams {
+                    key: "members",
+                    rule: "ascending and distinct",
+                },
+            });
+        }
+        if let Some(&i) = members.iter().find(|&&i| i >= n) {
+            return Err(SwarmError {
+                boat: i,
+                source: ControlError::BadParams {
+                    key: "members",
+                    rule: "boats of the swarm",
+                },
+            });
+        }
+        let mut controllers = Vec::with_capacity(members.len());
+        let mut scratch = Vec::with_capacity(members.len());
+        for &i in members {
+            let b = &self.params.boats[i];
             let links = self.params.graph.links(i).clone();
             scratch.push(
                 links
@@ -126,18 +159,24 @@ impl Swarm {
         }
         Ok(RunningSwarm {
             controllers,
+            members: members.to_vec(),
+            n,
             scratch,
             nu_hat_prev: vec![Vec3::zeros(); n],
-            outputs: vec![ControlOutput::default(); n],
+            outputs: vec![ControlOutput::default(); members.len()],
         })
     }
 }
 
-/// A running swarm: one [`Controller`] per boat.
+/// A running swarm, or a part of one ([`Swarm::start_part`]): one [`Controller`] per member.
 #[derive(Debug, Clone)]
 pub struct RunningSwarm {
     controllers: Vec<Controller>,
-    /// Per boat, its neighbours' messages (filled each step, never reallocated).
+    /// The boats stepped here (0-based, ascending); all of them for [`Swarm::start`].
+    members: Vec<usize>,
+    /// Boats in the whole swarm.
+    n: usize,
+    /// Per member, its neighbours' messages (filled each step, never reallocated).
     scratch: Vec<Vec<Neighbour>>,
     nu_hat_prev: Vec<Vec3>,
     outputs: Vec<ControlOutput>,
@@ -150,40 +189,80 @@ impl RunningSwarm {
     ///
     /// # Errors
     /// The first boat whose controller fails; boats before it have stepped, the others not.
+    /// A part ([`Swarm::start_part`]) refuses this call: it steps with
+    /// [`RunningSwarm::step_part`].
     pub fn step(
         &mut self,
         etas: &[Vec3],
         reference: &Reference,
         dt_s: f64,
     ) -> Result<&[ControlOutput], SwarmError> {
-        let n = self.controllers.len();
-        if etas.len() != n {
+        if self.members.len() != self.n {
             return Err(SwarmError {
-                boat: etas.len().min(n),
+                boat: 0,
                 source: ControlError::BadParams {
-                    key: "etas",
-                    rule: "one pose per boat",
+                    key: "members",
+                    rule: "every boat (a part steps with step_part)",
                 },
             });
         }
-        for (prev, c) in self.nu_hat_prev.iter_mut().zip(&self.controllers) {
-            *prev = c.nu_hat();
+        let mut nu_hats = std::mem::take(&mut self.nu_hat_prev);
+        let r = self
+            .step_part(etas, &mut nu_hats, reference, dt_s)
+            .map(|_| ());
+        self.nu_hat_prev = nu_hats;
+        r.map(|()| &self.outputs[..])
+    }
+
+    /// Step the members. `etas` and `nu_hats` hold one entry per boat of the whole swarm: the
+    /// poses measured now and the `nu_hat` of the previous step. Only the entries of members
+    /// and of the boats they hear are read; this call first writes its members' own
+    /// `nu_hat` (of the previous step, before this one) into `nu_hats`, so a caller can pass
+    /// them on to the parts that hear them. Outputs are in the members' order.
+    ///
+    /// # Errors
+    /// As [`RunningSwarm::step`], the boat named by its index in the whole swarm; also if
+    /// `etas` or `nu_hats` does not hold one entry per boat.
+    pub fn step_part(
+        &mut self,
+        etas: &[Vec3],
+        nu_hats: &mut [Vec3],
+        reference: &Reference,
+        dt_s: f64,
+    ) -> Result<&[ControlOutput], SwarmError> {
+        let n = self.n;
+        if etas.len() != n || nu_hats.len() != n {
+            return Err(SwarmError {
+                boat: etas.len().min(nu_hats.len()).min(n),
+                source: ControlError::BadParams {
+                    key: "etas",
+                    rule: "one pose and one nu_hat per boat",
+                },
+            });
         }
-        for i in 0..n {
-            let msgs = &mut self.scratch[i];
-            for (m, &(j, _)) in msgs.iter_mut().zip(&self.controllers[i].links().neighbours) {
-                m.eta = etas[j];
-                m.nu_hat = self.nu_hat_prev[j];
+        for (&i, c) in self.members.iter().zip(&self.controllers) {
+            nu_hats[i] = c.nu_hat();
+        }
+        for (m, &i) in self.members.iter().enumerate() {
+            let msgs = &mut self.scratch[m];
+            for (msg, &(j, _)) in msgs.iter_mut().zip(&self.controllers[m].links().neighbours) {
+                msg.eta = etas[j];
+                msg.nu_hat = nu_hats[j];
             }
-            let out = self.controllers[i]
+            let out = self.controllers[m]
                 .step(&etas[i], msgs, reference, dt_s)
                 .map_err(|source| SwarmError { boat: i, source })?;
-            self.outputs[i] = out;
+            self.outputs[m] = out;
         }
         Ok(&self.outputs)
     }
 
-    /// Boat i's controller.
+    /// The boats stepped here (0-based, ascending).
+    pub fn members(&self) -> &[usize] {
+        &self.members
+    }
+
+    /// The i-th member's controller (boat i for a whole swarm).
     ///
     /// # Panics
     /// If `i >= self.len()`.
@@ -191,7 +270,8 @@ impl RunningSwarm {
         &self.controllers[i]
     }
 
-    /// Tell boat i's controller what force was really applied.
+    /// Tell the i-th member's controller (boat i for a whole swarm) what force was really
+    /// applied.
     ///
     /// # Panics
     /// If `i >= self.len()`.
@@ -199,12 +279,12 @@ impl RunningSwarm {
         self.controllers[i].set_applied(tau);
     }
 
-    /// Number of boats.
+    /// Number of members (of boats, for a whole swarm).
     pub fn len(&self) -> usize {
         self.controllers.len()
     }
 
-    /// Always false.
+    /// No members.
     pub fn is_empty(&self) -> bool {
         self.controllers.is_empty()
     }

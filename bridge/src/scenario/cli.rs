@@ -41,6 +41,11 @@ pub struct SimulateArgs {
     /// Do not write the PNG plots (metrics.json and trajectory.csv only).
     #[arg(long)]
     pub no_plots: bool,
+    /// Step the boats on at most this many threads, as a pipeline of stages that hear only
+    /// earlier stages (default: one per available core; a graph with cycles may use fewer).
+    /// The results are the same for any number.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=1024))]
+    pub threads: Option<u64>,
 }
 
 /// Run `flotilla simulate`: validate, simulate, write outputs, print a summary table.
@@ -61,7 +66,9 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
         network: args.no_network.then_some(false),
         duration_s: args.duration_s,
         progress: true,
+        threads: args.threads.and_then(|t| usize::try_from(t).ok()),
     };
+    let threads = super::stepping_threads(&config, &options)?;
     let result =
         super::run(&config, &options).with_context(|| format!("simulating {}", config.origin))?;
     let written = if args.no_plots {
@@ -81,6 +88,12 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
         .then(|| SpecFigures::for_run(&m.law, m.saturated, m.network))
         .flatten();
     println!("{}", m.summary_table(spec.as_ref()));
+    println!(
+        "stepped {:.1} s of simulated time in {:.3} s wall on {threads} thread{}",
+        m.sim_time_s,
+        m.wall_time_s,
+        if threads == 1 { "" } else { "s" }
+    );
     for f in written {
         println!("wrote {}", f.display());
     }

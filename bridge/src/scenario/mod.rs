@@ -16,6 +16,9 @@
 //! unsaturated its initial kick (tens of kN held for a whole step) overshoots, and it settles in
 //! about 60 s at 1 ms and 39 s at 0.25 ms (spec 1.3 s).
 //!
+//! The boats are stepped on up to one thread per core, as a pipeline of stages that hear only
+//! earlier stages ([`pipeline`]); every thread count gives the same run, bit for bit.
+//!
 //! [`run`] returns the metrics (computed every step, see [`metrics`]) and a [`Trajectory`]
 //! logged every `scenario.log_every_s`; [`write_outputs`] writes `metrics.json`,
 //! `trajectory.csv` and the PNG plots of the paper's Figures 4-8. Metrics and plots also work
@@ -23,6 +26,7 @@
 
 pub mod cli;
 pub mod metrics;
+pub mod pipeline;
 pub mod plots;
 pub mod trajectory;
 
@@ -53,6 +57,9 @@ pub struct RunOptions {
     pub duration_s: Option<f64>,
     /// Show a progress bar on stderr (hidden when stderr is not a terminal).
     pub progress: bool,
+    /// `--threads`: at most this many threads step the boats (a pipeline of stages, see
+    /// [`pipeline`]; same results for any number). `None`: one per available core.
+    pub threads: Option<usize>,
 }
 
 /// What a run produced.
@@ -148,17 +155,13 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<RunResult, ScenarioE
     let log_every = ((sc.log_every_s / dt_s).round() as usize).max(1);
     let rows = steps / log_every + 1;
 
-    let mut vessels: Vec<Vessel> = (0..n).map(|i| cfg.plant_at_rest(i, etas[i])).collect();
+    let vessels: Vec<Vessel> = (0..n).map(|i| cfg.plant_at_rest(i, etas[i])).collect();
     let mbars: Vec<_> = cfg.boats.iter().map(|b| b.mbar).collect();
     let swarm = Swarm::new(cfg.swarm_params())?;
-    let measured = |v: &Vessel| {
-        let e = v.state().eta;
-        Vec3::new(e.x, e.y, wrap_pi(e.z))
-    };
     for (eta, v) in etas.iter_mut().zip(&vessels) {
-        *eta = measured(v);
+        let e = v.state().eta;
+        *eta = Vec3::new(e.x, e.y, wrap_pi(e.z));
     }
-    let mut running = swarm.start(&etas)?;
 
     let names: Vec<String> = cfg.boats.iter().map(|b| b.name.clone()).collect();
     let offsets: Vec<Vec3> = cfg.boats.iter().map(|b| b.offset).collect();
@@ -180,67 +183,31 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<RunResult, ScenarioE
         rows,
     );
     let mut acc = MetricsAccumulator::new(names, offsets, k_b, tau_limit);
-    let mut row: Vec<BoatSample> = vec![
-        BoatSample {
-            eta: Vec3::zeros(),
-            nu: None,
-            nu_hat: Vec3::zeros(),
-            tau: Vec3::zeros(),
-            tau_cmd: None,
-            z1: Vec3::zeros(),
-            f: None,
-            f_hat: Vec3::zeros(),
-        };
-        n
-    ];
+    let threads = threads(options)?;
 
     let bar = progress_bar(options.progress, steps as u64);
-    let bar_every = (steps / 400).max(1);
-    let mut stop_reason = None;
     let started = Instant::now();
-    let mut k_done = 0;
-    for k in 0..=steps {
-        let t_s = k as f64 * dt_s;
-        let reference = cfg.leader.sample(t_s);
-        for (eta, v) in etas.iter_mut().zip(&vessels) {
-            *eta = measured(v);
-        }
-        let outputs = match running.step(&etas, &reference, if k == 0 { 0.0 } else { dt_s }) {
-            Ok(o) => o,
-            Err(e) => {
-                stop_reason = Some(format!("t = {t_s:.3} s: {e}"));
-                break;
-            }
-        };
-        for (i, (v, out)) in vessels.iter_mut().zip(outputs).enumerate() {
-            let state = *v.state();
-            let f = v.lumped_force_for(&mbars[i]);
-            // The last row is only measured: the run ends at t = duration.
-            let tau = if k < steps {
-                v.step(&out.tau, dt_s)
-            } else {
-                v.params().saturate(&out.tau)
-            };
-            row[i] = BoatSample {
-                eta: state.eta,
-                nu: Some(state.nu),
-                nu_hat: out.nu_hat,
-                tau,
-                tau_cmd: Some(out.tau_cmd),
-                z1: out.z1,
-                f: Some(f),
-                f_hat: out.f_hat,
-            };
-        }
-        acc.push(t_s, &reference.eta_d, &row);
-        if k % log_every == 0 {
-            trajectory.push(t_s, reference.eta_d, &row);
-        }
-        k_done = k;
-        if k % bar_every == 0 {
-            bar.set_position(k as u64);
-        }
-    }
+    let ended = pipeline::run(
+        pipeline::Plan {
+            swarm: &swarm,
+            leader: &cfg.leader,
+            eta0: &etas,
+            vessels,
+            mbars,
+            steps,
+            dt_s,
+        },
+        threads,
+        pipeline::Sink {
+            acc: &mut acc,
+            trajectory: &mut trajectory,
+            bar: &bar,
+            bar_every: (steps / 400).max(1),
+            log_every,
+        },
+    )?;
+    debug_assert_eq!(ended.stages, stepping_threads(config, options).unwrap_or(0));
+    let (stop_reason, k_done) = (ended.stop_reason, ended.k_done);
     let wall_time_s = started.elapsed().as_secs_f64();
     bar.finish_and_clear();
     let completed = stop_reason.is_none() && k_done == steps;
@@ -257,6 +224,28 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<RunResult, ScenarioE
         metrics,
         trajectory,
     })
+}
+
+/// `options.threads`, or one per available core.
+fn threads(options: &RunOptions) -> Result<usize, ScenarioError> {
+    match options.threads {
+        Some(0) => Err(ScenarioError::BadOption {
+            option: "--threads",
+            rule: "must be >= 1 (got 0)".to_owned(),
+        }),
+        Some(t) => Ok(t),
+        None => Ok(std::thread::available_parallelism().map_or(1, |p| p.get())),
+    }
+}
+
+/// How many threads [`run`] steps `config`'s boats on with `options`: at most
+/// `options.threads` (default: the available cores), fewer where the graph allows fewer
+/// stages ([`pipeline::stages`]).
+///
+/// # Errors
+/// `--threads 0`.
+pub fn stepping_threads(config: &Config, options: &RunOptions) -> Result<usize, ScenarioError> {
+    Ok(pipeline::stages(&config.graph, threads(options)?).len())
 }
 
 fn progress_bar(show: bool, len: u64) -> indicatif::ProgressBar {

@@ -9,7 +9,7 @@ type Vec3 = Vector3<f64>;
 
 /// One boat at one instant. Frames and units as in `docs/frames-and-units.md`: `eta` earth
 /// frame (m, m, rad), `nu` body frame (m/s, m/s, rad/s), forces body frame (N, N, N m).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct BoatSample {
     /// True (or measured) pose.
     pub eta: Vec3,

@@ -1,0 +1,513 @@
+//! The scenario's stepping loop, on one thread or as a pipeline of threads.
+//!
+//! At step k a boat needs its neighbours' poses of step k and their `nu_hat` of step k - 1,
+//! nothing newer. So where the graph lets the boats be split into stages, each stage hearing
+//! only boats of its own or earlier stages (a directed acyclic graph, such as the paper's chain
+//! 1 -> 2 -> ... -> 6 and 1 -> 6, or the scale lattice), the stages run one behind the other on
+//! their own threads: stage 0 steps its boats over a block of steps and hands the block on;
+//! stage 1 steps its boats over the same block, reading stage 0's poses and estimates from it;
+//! the last stage also feeds the metrics and the log. No stage waits for a later one, so the
+//! threads meet once per block (hundreds of steps), not at every step. Each boat's controller
+//! and plant do the same operations on the same inputs in the same order as on one thread, so
+//! the results are bit-for-bit the same for any number of stages (tested).
+//!
+//! Stages are cut from a topological order of the graph (Kahn's algorithm, lowest boat first);
+//! boats on a cycle of the graph, and every boat hearing one, go into the last stage. A graph
+//! that is one cycle runs on one thread.
+//!
+//! Blocks circulate as indices over bounded channels; a block's buffers are sized once, so the
+//! loop allocates nothing per step. A two-thread runner that met at every step was tried
+//! earlier and gained nothing (docs/performance.md).
+
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::{Mutex, MutexGuard};
+
+use flotilla_sim::physics::Vessel;
+use indicatif::ProgressBar;
+
+use super::{wrap_pi, BoatSample, MetricsAccumulator, Trajectory, Vec3};
+use crate::control::{Graph, Reference, ReferencePath, RunningSwarm, Swarm, SwarmError};
+
+/// Steps per block for `n` boats: at most 32 steps and about 2048 boat-steps (540 KB). Blocks
+/// of 4 to 32 steps got faster with size, 64 to 512 were no faster than 32
+/// (docs/performance.md).
+fn block_steps(n: usize) -> usize {
+    (2048 / n.max(1)).clamp(1, 32)
+}
+
+/// Split the boats into at most `threads` stages, each hearing only boats of its own or earlier
+/// stages, members ascending. Boats are taken in a topological order of `graph` (lowest
+/// ready boat first) and cut into equal runs; boats on a cycle, or hearing one, join the last
+/// stage. Always at least one stage (for at least one boat), never an empty one.
+pub fn stages(graph: &Graph, threads: usize) -> Vec<Vec<usize>> {
+    let n = graph.len();
+    if n == 0 {
+        return Vec::new();
+    }
+    let threads = threads.clamp(1, n);
+    let mut unheard = vec![0usize; n];
+    let mut heard_by = vec![Vec::new(); n];
+    for (i, count) in unheard.iter_mut().enumerate() {
+        for &(j, _) in &graph.links(i).neighbours {
+            *count += 1;
+            heard_by[j].push(i);
+        }
+    }
+    let mut ready: BinaryHeap<Reverse<usize>> =
+        (0..n).filter(|&i| unheard[i] == 0).map(Reverse).collect();
+    let mut order = Vec::with_capacity(n);
+    while let Some(Reverse(j)) = ready.pop() {
+        order.push(j);
+        for &i in &heard_by[j] {
+            unheard[i] -= 1;
+            if unheard[i] == 0 {
+                ready.push(Reverse(i));
+            }
+        }
+    }
+    let per = n.div_ceil(threads);
+    let mut out: Vec<Vec<usize>> = Vec::with_capacity(threads);
+    let mut placed = vec![false; n];
+    for chunk in order.chunks(per).take(threads - 1) {
+        // A run is a stage only if boats remain for the last one.
+        if out.iter().map(Vec::len).sum::<usize>() + chunk.len() == n {
+            break;
+        }
+        for &i in chunk {
+            placed[i] = true;
+        }
+        out.push(chunk.to_vec());
+    }
+    out.push((0..n).filter(|&i| !placed[i]).collect());
+    for s in &mut out {
+        s.sort_unstable();
+    }
+    out
+}
+
+/// What one stage publishes per boat and step for the later stages.
+#[derive(Debug, Clone, Copy)]
+struct Heard {
+    /// The pose measured at the step.
+    eta: Vec3,
+    /// `nu_hat` of the previous step.
+    nu_hat: Vec3,
+}
+
+/// One block of steps: for every step a row of `n` entries per table.
+#[derive(Debug)]
+struct Block {
+    first_k: usize,
+    /// Steps in the block (the last one is the failed step if `stop` is set).
+    len: usize,
+    heard: Vec<Heard>,
+    samples: Vec<BoatSample>,
+    /// The first failure so far: its step and the lowest failing boat at that step.
+    stop: Option<(usize, SwarmError)>,
+}
+
+/// A stage: some boats, their controllers and plants.
+struct Stage {
+    running: RunningSwarm,
+    /// The members' plants and nominal inertias, in the members' order.
+    vessels: Vec<Vessel>,
+    mbars: Vec<nalgebra::Matrix3<f64>>,
+    /// Boats of earlier stages that a member hears.
+    heard: Vec<usize>,
+    /// One entry per boat of the swarm (members and the boats in `heard` are used).
+    etas: Vec<Vec3>,
+    nu_hats: Vec<Vec3>,
+}
+
+impl Stage {
+    /// Step `k`: measure the members, read what they hear from earlier stages in `heard`,
+    /// step their controllers and (unless `last`) their plants, and write their entries of
+    /// `heard` (also on failure) and `samples`.
+    fn step(
+        &mut self,
+        reference: &Reference,
+        dt_s: f64,
+        last: bool,
+        heard: &mut [Heard],
+        samples: &mut [BoatSample],
+    ) -> Result<(), SwarmError> {
+        let members = self.running.members();
+        for (&i, v) in members.iter().zip(&self.vessels) {
+            let e = v.state().eta;
+            self.etas[i] = Vec3::new(e.x, e.y, wrap_pi(e.z));
+        }
+        for &j in &self.heard {
+            self.etas[j] = heard[j].eta;
+            self.nu_hats[j] = heard[j].nu_hat;
+        }
+        let result = self
+            .running
+            .step_part(&self.etas, &mut self.nu_hats, reference, dt_s)
+            .map(|_| ());
+        let members = self.running.members();
+        for &i in members {
+            heard[i] = Heard {
+                eta: self.etas[i],
+                nu_hat: self.nu_hats[i],
+            };
+        }
+        result?;
+        let outputs = self.running.outputs();
+        for (m, ((&i, v), out)) in members
+            .iter()
+            .zip(self.vessels.iter_mut())
+            .zip(outputs)
+            .enumerate()
+        {
+            let state = *v.state();
+            let f = v.lumped_force_for(&self.mbars[m]);
+            // The last row is only measured: the run ends at t = duration.
+            let tau = if last {
+                v.params().saturate(&out.tau)
+            } else {
+                v.step(&out.tau, dt_s)
+            };
+            samples[i] = BoatSample {
+                eta: state.eta,
+                nu: Some(state.nu),
+                nu_hat: out.nu_hat,
+                tau,
+                tau_cmd: Some(out.tau_cmd),
+                z1: out.z1,
+                f: Some(f),
+                f_hat: out.f_hat,
+            };
+        }
+        Ok(())
+    }
+}
+
+/// The last stage's outputs: metrics, log, progress.
+pub(super) struct Sink<'a> {
+    pub acc: &'a mut MetricsAccumulator,
+    pub trajectory: &'a mut Trajectory,
+    pub bar: &'a ProgressBar,
+    pub bar_every: usize,
+    pub log_every: usize,
+}
+
+/// The run's fixed inputs.
+pub(super) struct Plan<'a> {
+    pub swarm: &'a Swarm,
+    pub leader: &'a ReferencePath,
+    /// The boats' first measured poses.
+    pub eta0: &'a [Vec3],
+    pub vessels: Vec<Vessel>,
+    pub mbars: Vec<nalgebra::Matrix3<f64>>,
+    pub steps: usize,
+    pub dt_s: f64,
+}
+
+/// How a stepping loop ended.
+#[derive(Debug)]
+pub(super) struct Ended {
+    /// The last step fed to the metrics.
+    pub k_done: usize,
+    /// Why it stopped before `steps`, if it did.
+    pub stop_reason: Option<String>,
+    /// Stages (threads) used.
+    pub stages: usize,
+}
+
+fn lock(m: &Mutex<Block>) -> MutexGuard<'_, Block> {
+    // A block is only poisoned if a stage panicked, and then the run is over anyway.
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// Step steps 0..=plan.steps on up to `threads` threads (see the module documentation).
+///
+/// # Errors
+/// A stage's boats cannot be started ([`Swarm::start_part`]).
+pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ended, SwarmError> {
+    let n = plan.eta0.len();
+    let parts = stages(&plan.swarm.params().graph, threads);
+    let mut stage_of = vec![0; n];
+    for (s, members) in parts.iter().enumerate() {
+        for &i in members {
+            stage_of[i] = s;
+        }
+    }
+    let mut vessels: Vec<Option<Vessel>> = plan.vessels.into_iter().map(Some).collect();
+    let mut built = Vec::with_capacity(parts.len());
+    for (s, members) in parts.iter().enumerate() {
+        let running = plan.swarm.start_part(plan.eta0, members)?;
+        let mut heard: Vec<usize> = members
+            .iter()
+            .flat_map(|&i| plan.swarm.params().graph.links(i).neighbours.iter())
+            .map(|&(j, _)| j)
+            .filter(|&j| stage_of[j] != s)
+            .collect();
+        heard.sort_unstable();
+        heard.dedup();
+        debug_assert!(heard.iter().all(|&j| stage_of[j] < s));
+        built.push(Stage {
+            running,
+            vessels: members.iter().filter_map(|&i| vessels[i].take()).collect(),
+            mbars: members.iter().map(|&i| plan.mbars[i]).collect(),
+            heard,
+            etas: plan.eta0.to_vec(),
+            nu_hats: vec![Vec3::zeros(); n],
+        });
+    }
+    let b = block_steps(n);
+    let count = built.len() + 2;
+    let blocks: Vec<Mutex<Block>> = (0..count)
+        .map(|_| {
+            Mutex::new(Block {
+                first_k: 0,
+                len: 0,
+                heard: vec![
+                    Heard {
+                        eta: Vec3::zeros(),
+                        nu_hat: Vec3::zeros()
+                    };
+                    b * n
+                ],
+                samples: vec![BoatSample::default(); b * n],
+                stop: None,
+            })
+        })
+        .collect();
+    // Channel s carries block indices into stage s; the last stage returns them to channel 0.
+    let (mut txs, mut rxs): (Vec<_>, Vec<_>) = (0..built.len())
+        .map(|_| sync_channel::<usize>(count))
+        .map(|(t, r)| (Some(t), Some(r)))
+        .unzip();
+    for id in 0..count {
+        if let Some(t) = &txs[0] {
+            let _ = t.send(id);
+        }
+    }
+    let env = Env {
+        leader: plan.leader,
+        blocks: &blocks,
+        steps: plan.steps,
+        dt_s: plan.dt_s,
+        block_steps: b,
+        n,
+    };
+    let stages_used = built.len();
+    let mut last = built.pop().expect("at least one stage");
+    let last_index = stages_used - 1;
+    let ended = std::thread::scope(|scope| {
+        for (s, mut stage) in built.into_iter().enumerate() {
+            let input = rxs[s].take().expect("one receiver per stage");
+            let output = txs[s + 1].clone().expect("one sender per stage");
+            let env = &env;
+            std::thread::Builder::new()
+                .name(format!("stage{s}"))
+                .spawn_scoped(scope, move || {
+                    env.stage_loop(&mut stage, s == 0, &input, &output, None);
+                })
+                .expect("spawning a stage thread");
+        }
+        let input = rxs[last_index].take().expect("one receiver per stage");
+        let output = txs[0].take().expect("the return channel");
+        // The other stages' own ends go now, so every stage sees its neighbours leave.
+        txs.clear();
+        let mut sink = sink;
+        let end = env.stage_loop(&mut last, last_index == 0, &input, &output, Some(&mut sink));
+        drop(input);
+        drop(output);
+        end
+    });
+    Ok(Ended {
+        stages: stages_used,
+        ..ended
+    })
+}
+
+/// What every stage shares.
+struct Env<'a> {
+    leader: &'a ReferencePath,
+    blocks: &'a [Mutex<Block>],
+    steps: usize,
+    dt_s: f64,
+    block_steps: usize,
+    n: usize,
+}
+
+impl Env<'_> {
+    /// Take blocks from `input`, step `stage` over them and pass them to `output`, until the
+    /// block with the last step (or a failure) has passed or a neighbour stage has gone.
+    /// The first stage fills a block's steps; the one with a `sink` feeds it.
+    fn stage_loop(
+        &self,
+        stage: &mut Stage,
+        first: bool,
+        input: &Receiver<usize>,
+        output: &SyncSender<usize>,
+        mut sink: Option<&mut Sink<'_>>,
+    ) -> Ended {
+        let n = self.n;
+        let mut next_k = 0;
+        let mut ended = Ended {
+            k_done: 0,
+            stop_reason: None,
+            stages: 0,
+        };
+        while let Ok(id) = input.recv() {
+            let mut guard = lock(&self.blocks[id]);
+            let block = &mut *guard;
+            if first {
+                block.first_k = next_k;
+                block.len = self.block_steps.min(self.steps + 1 - next_k);
+                block.stop = None;
+            }
+            let mut len = block.len;
+            for s in 0..len {
+                let k = block.first_k + s;
+                let t_s = k as f64 * self.dt_s;
+                let reference = self.leader.sample(t_s);
+                let rows = s * n..(s + 1) * n;
+                let dt = if k == 0 { 0.0 } else { self.dt_s };
+                let result = stage.step(
+                    &reference,
+                    dt,
+                    k == self.steps,
+                    &mut block.heard[rows.clone()],
+                    &mut block.samples[rows.clone()],
+                );
+                if let Err(e) = result {
+                    let earlier = match &block.stop {
+                        Some((ks, other)) => k < *ks || e.boat < other.boat,
+                        None => true,
+                    };
+                    if earlier {
+                        block.stop = Some((k, e));
+                    }
+                    len = s + 1;
+                    break;
+                }
+                if block.stop.as_ref().is_some_and(|(ks, _)| *ks == k) {
+                    break;
+                }
+                if let Some(sink) = sink.as_deref_mut() {
+                    let samples = &block.samples[rows];
+                    sink.acc.push(t_s, &reference.eta_d, samples);
+                    if k.is_multiple_of(sink.log_every) {
+                        sink.trajectory.push(t_s, reference.eta_d, samples);
+                    }
+                    if k.is_multiple_of(sink.bar_every) {
+                        sink.bar.set_position(k as u64);
+                    }
+                    ended.k_done = k;
+                }
+            }
+            block.len = len;
+            let done = block.first_k + len > self.steps || block.stop.is_some();
+            if done {
+                if let Some((k, e)) = &block.stop {
+                    ended.stop_reason = Some(format!("t = {:.3} s: {e}", *k as f64 * self.dt_s));
+                }
+            }
+            next_k = block.first_k + len;
+            drop(guard);
+            // The first stage leaves once it has filled the last block, so the last stage's
+            // returns may find nobody: it goes on with the blocks it was handed.
+            if (output.send(id).is_err() && sink.is_none()) || done {
+                break;
+            }
+        }
+        ended
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every boat hears only boats of its own or an earlier stage; every boat is in exactly
+    /// one stage; no stage is empty; members ascend.
+    fn assert_valid(graph: &Graph, parts: &[Vec<usize>]) {
+        let n = graph.len();
+        let mut stage_of = vec![usize::MAX; n];
+        for (s, members) in parts.iter().enumerate() {
+            assert!(!members.is_empty(), "stage {s} is empty: {parts:?}");
+            assert!(members.windows(2).all(|w| w[0] < w[1]), "{parts:?}");
+            for &i in members {
+                assert_eq!(stage_of[i], usize::MAX, "boat {i} twice: {parts:?}");
+                stage_of[i] = s;
+            }
+        }
+        for i in 0..n {
+            assert_ne!(stage_of[i], usize::MAX, "boat {i} in no stage: {parts:?}");
+            for &(j, _) in &graph.links(i).neighbours {
+                assert!(
+                    stage_of[j] <= stage_of[i],
+                    "boat {i} (stage {}) hears boat {j} of the later stage {}",
+                    stage_of[i],
+                    stage_of[j]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_paper_chain_splits_into_equal_runs() {
+        let g = Graph::paper();
+        assert_eq!(stages(&g, 1), vec![vec![0, 1, 2, 3, 4, 5]]);
+        assert_eq!(stages(&g, 2), vec![vec![0, 1, 2], vec![3, 4, 5]]);
+        assert_eq!(stages(&g, 3), vec![vec![0, 1], vec![2, 3], vec![4, 5]]);
+        assert_eq!(stages(&g, 6).len(), 6);
+        assert_eq!(stages(&g, 64).len(), 6);
+        assert_eq!(stages(&g, 0).len(), 1);
+    }
+
+    #[test]
+    fn boats_on_or_after_a_cycle_go_to_the_last_stage() {
+        // A ring 0 -> 1 -> 2 -> 0: one stage whatever the threads.
+        let ring = Graph::new(&[vec![2], vec![0], vec![1]], &[true, false, false]).unwrap();
+        assert_eq!(stages(&ring, 4), vec![vec![0, 1, 2]]);
+        // 0 -> 1 <-> 2, 2 -> 3: only boat 0 can run ahead.
+        let g = Graph::new(
+            &[vec![], vec![0, 2], vec![1], vec![2]],
+            &[true, false, false, false],
+        )
+        .unwrap();
+        let parts = stages(&g, 2);
+        assert_eq!(parts, vec![vec![0], vec![1, 2, 3]]);
+        assert_valid(&g, &parts);
+    }
+
+    proptest::proptest! {
+        /// Random graphs: mostly edges from lower to higher boats (chains and lattices), some
+        /// back edges (cycles).
+        #[test]
+        fn random_graphs_split_validly_for_any_thread_count(
+            n in 1usize..=40,
+            bits in proptest::collection::vec(0u8..100, 40 * 40),
+            leaders in proptest::collection::vec(0u8..100, 40),
+            threads in 1usize..=8,
+        ) {
+            let hears_leader: Vec<bool> = (0..n).map(|i| i == 0 || leaders[i] < 20).collect();
+            let hears: Vec<Vec<usize>> = (0..n)
+                .map(|i| {
+                    (0..n)
+                        .filter(|&j| j != i && bits[i * 40 + j] < if j < i { 15 } else { 3 })
+                        .collect()
+                })
+                .collect();
+            if let Ok(g) = Graph::new(&hears, &hears_leader) {
+                let parts = stages(&g, threads);
+                proptest::prop_assert!(parts.len() <= threads);
+                assert_valid(&g, &parts);
+            }
+        }
+    }
+
+    #[test]
+    fn blocks_stay_small() {
+        assert_eq!(block_steps(6), 32);
+        assert_eq!(block_steps(1000), 2);
+        assert_eq!(block_steps(100_000), 1);
+        assert_eq!(block_steps(0), 32);
+    }
+}
