@@ -96,7 +96,7 @@ pub struct Metrics {
     pub per_boat: Vec<BoatMetrics>,
 }
 
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 struct Rms {
     sum_sq: Vec3,
     count: usize,
@@ -114,6 +114,12 @@ impl Rms {
         }
     }
 
+    fn merge(&mut self, later: &Rms) {
+        self.sum_sq += later.sum_sq;
+        self.count += later.count;
+        self.missing |= later.missing;
+    }
+
     fn value(&self) -> Option<[f64; 3]> {
         (self.count > 0 && !self.missing).then(|| {
             let v = self.sum_sq / self.count as f64;
@@ -122,15 +128,128 @@ impl Rms {
     }
 }
 
-#[derive(Debug, Clone)]
-struct BoatAcc {
+/// One boat's figures over a run of consecutive instants. Two runs, one after the other,
+/// merge into the figures of both ([`BoatAcc::merge`]): a pipeline stage accumulates its own
+/// boats over a block of steps and the last stage merges the blocks in order.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BoatAcc {
+    samples: usize,
+    /// Barrier ratio at the first instant.
+    blf_first: f64,
     blf_max: f64,
-    err_max: Option<f64>,
-    settled_since: Option<f64>,
     tau_abs_max: Vec3,
+    tau_cmd_abs_max: Option<Vec3>,
+    tau_cmd_missing: bool,
+    err_sum: f64,
+    err_count: usize,
+    err_max: Option<f64>,
+    /// Since when the boat has been inside the settling band without a break (`None`: not at
+    /// the last instant).
+    settled_since: Option<f64>,
+    /// Inside the band at every instant of the run.
+    settled_throughout: bool,
+    vel: Rms,
+    lumped: Rms,
+}
+
+impl Default for BoatAcc {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl BoatAcc {
+    /// Nothing yet.
+    pub fn new() -> Self {
+        Self {
+            samples: 0,
+            blf_first: 0.0,
+            blf_max: 0.0,
+            tau_abs_max: Vec3::zeros(),
+            tau_cmd_abs_max: None,
+            tau_cmd_missing: false,
+            err_sum: 0.0,
+            err_count: 0,
+            err_max: None,
+            settled_since: None,
+            settled_throughout: true,
+            vel: Rms::default(),
+            lumped: Rms::default(),
+        }
+    }
+
+    /// Add one instant: the leader's pose, the boat's offset, the barrier widths and its sample.
+    pub fn push(&mut self, time_s: f64, eta_d: &Vec3, offset: &Vec3, k_b: &Vec3, s: &BoatSample) {
+        let ratio = s.z1.abs().component_div(k_b).max();
+        if self.samples == 0 {
+            self.blf_first = ratio;
+        }
+        self.samples += 1;
+        self.blf_max = self.blf_max.max(ratio);
+        self.tau_abs_max = self.tau_abs_max.sup(&s.tau.abs());
+        match s.tau_cmd {
+            Some(c) => {
+                let c = c.abs();
+                self.tau_cmd_abs_max = Some(self.tau_cmd_abs_max.map_or(c, |m| m.sup(&c)));
+            }
+            None => self.tau_cmd_missing = true,
+        }
+        let e = s.eta - eta_d - offset;
+        let err = e.x.hypot(e.y);
+        if err >= SETTLE_BAND_M || !err.is_finite() {
+            self.settled_since = None;
+            self.settled_throughout = false;
+        } else if self.settled_since.is_none() {
+            self.settled_since = Some(time_s);
+        }
+        if time_s >= POS_ERR_FROM_S {
+            self.err_sum += err;
+            self.err_count += 1;
+            self.err_max = Some(self.err_max.map_or(err, |m| m.max(err)));
+        }
+        if time_s >= EST_RMS_FROM_S {
+            self.vel.add(&s.nu_hat, s.nu.as_ref());
+            self.lumped.add(&s.f_hat, s.f.as_ref());
+        }
+    }
+
+    /// Append `later`, the figures of the instants right after this run's.
+    pub fn merge(&mut self, later: &BoatAcc) {
+        if later.samples == 0 {
+            return;
+        }
+        if self.samples == 0 {
+            *self = *later;
+            return;
+        }
+        self.samples += later.samples;
+        self.blf_max = self.blf_max.max(later.blf_max);
+        self.tau_abs_max = self.tau_abs_max.sup(&later.tau_abs_max);
+        self.tau_cmd_abs_max = match (self.tau_cmd_abs_max, later.tau_cmd_abs_max) {
+            (Some(a), Some(b)) => Some(a.sup(&b)),
+            (a, b) => a.or(b),
+        };
+        self.tau_cmd_missing |= later.tau_cmd_missing;
+        self.err_sum += later.err_sum;
+        self.err_count += later.err_count;
+        self.err_max = match (self.err_max, later.err_max) {
+            (Some(a), Some(b)) => Some(a.max(b)),
+            (a, b) => a.or(b),
+        };
+        // Settled through all of `later`: the settled run started here goes on.
+        if !(later.settled_throughout && self.settled_since.is_some()) {
+            self.settled_since = later.settled_since;
+        }
+        self.settled_throughout &= later.settled_throughout;
+        self.vel.merge(&later.vel);
+        self.lumped.merge(&later.lumped);
+    }
 }
 
 /// Feeds on samples, one instant at a time; never allocates after construction.
+///
+/// Per-boat figures are kept per boat ([`BoatAcc`]) and combined at [`MetricsAccumulator::finish`]:
+/// sums over boats and instants (the mean error, the RMS figures) are added boat by boat.
 #[derive(Debug, Clone)]
 pub struct MetricsAccumulator {
     names: Vec<String>,
@@ -139,17 +258,6 @@ pub struct MetricsAccumulator {
     tau_limit: Vec3,
     samples: usize,
     last_t: f64,
-    blf_max: f64,
-    blf_at_start: f64,
-    tau_abs_max: Vec3,
-    tau_cmd_abs_max: Option<Vec3>,
-    tau_cmd_missing: bool,
-    err_sum: f64,
-    err_count: usize,
-    err_max: Option<f64>,
-    settled_since: Option<f64>,
-    vel: Rms,
-    lumped: Rms,
     min_sep: Option<f64>,
     boats: Vec<BoatAcc>,
 }
@@ -165,83 +273,52 @@ impl MetricsAccumulator {
             tau_limit,
             samples: 0,
             last_t: 0.0,
-            blf_max: 0.0,
-            blf_at_start: 0.0,
-            tau_abs_max: Vec3::zeros(),
-            tau_cmd_abs_max: None,
-            tau_cmd_missing: false,
-            err_sum: 0.0,
-            err_count: 0,
-            err_max: None,
-            settled_since: None,
-            vel: Rms::default(),
-            lumped: Rms::default(),
             min_sep: None,
-            boats: vec![
-                BoatAcc {
-                    blf_max: 0.0,
-                    err_max: None,
-                    settled_since: None,
-                    tau_abs_max: Vec3::zeros()
-                };
-                n
-            ],
+            boats: vec![BoatAcc::new(); n],
         }
+    }
+
+    /// The boats' offsets, in order.
+    pub fn offsets(&self) -> &[Vec3] {
+        &self.offsets
+    }
+
+    /// The barrier widths.
+    pub fn k_b(&self) -> &Vec3 {
+        &self.k_b
     }
 
     /// Add one instant: the leader's pose and one sample per boat.
     pub fn push(&mut self, time_s: f64, eta_d: &Vec3, samples: &[BoatSample]) {
-        let first = self.samples == 0;
+        self.push_boats(time_s, eta_d, samples);
+        self.push_swarm(time_s, samples.iter().map(|s| s.eta));
+    }
+
+    /// Add one instant's swarm-wide figures only (the separation, from every boat's pose in
+    /// order); the per-boat figures come separately, through [`MetricsAccumulator::merge_boat`].
+    pub fn push_swarm(&mut self, time_s: f64, etas: impl Iterator<Item = Vec3> + Clone) {
         self.samples += 1;
         self.last_t = time_s;
-        let mut all_settled = true;
-        let mut blf_now: f64 = 0.0;
-        for (i, s) in samples.iter().enumerate() {
-            let b = &mut self.boats[i];
-            let ratio = s.z1.abs().component_div(&self.k_b).max();
-            blf_now = blf_now.max(ratio);
-            b.blf_max = b.blf_max.max(ratio);
-            let tau = s.tau.abs();
-            b.tau_abs_max = b.tau_abs_max.sup(&tau);
-            self.tau_abs_max = self.tau_abs_max.sup(&tau);
-            match s.tau_cmd {
-                Some(c) => {
-                    let c = c.abs();
-                    self.tau_cmd_abs_max = Some(self.tau_cmd_abs_max.map_or(c, |m| m.sup(&c)));
-                }
-                None => self.tau_cmd_missing = true,
-            }
-            let e = s.eta - eta_d - self.offsets[i];
-            let err = e.x.hypot(e.y);
-            if err >= SETTLE_BAND_M || !err.is_finite() {
-                all_settled = false;
-                b.settled_since = None;
-            } else if b.settled_since.is_none() {
-                b.settled_since = Some(time_s);
-            }
-            if time_s >= POS_ERR_FROM_S {
-                self.err_sum += err;
-                self.err_count += 1;
-                self.err_max = Some(self.err_max.map_or(err, |m| m.max(err)));
-                b.err_max = Some(b.err_max.map_or(err, |m| m.max(err)));
-            }
-            if time_s >= EST_RMS_FROM_S {
-                self.vel.add(&s.nu_hat, s.nu.as_ref());
-                self.lumped.add(&s.f_hat, s.f.as_ref());
-            }
-            for t in &samples[i + 1..] {
-                let d = (s.eta.xy() - t.eta.xy()).norm();
+        let mut rest = etas.clone();
+        for a in etas {
+            rest.next();
+            for b in rest.clone() {
+                let d = (a.xy() - b.xy()).norm();
                 self.min_sep = Some(self.min_sep.map_or(d, |m| m.min(d)));
             }
         }
-        self.blf_max = self.blf_max.max(blf_now);
-        if first {
-            self.blf_at_start = blf_now;
-        }
-        if !all_settled {
-            self.settled_since = None;
-        } else if self.settled_since.is_none() {
-            self.settled_since = Some(time_s);
+    }
+
+    /// Append `later`, boat `i`'s figures over the instants right after those it has.
+    pub fn merge_boat(&mut self, i: usize, later: &BoatAcc) {
+        self.boats[i].merge(later);
+    }
+
+    /// Add one instant's per-boat figures only (one sample per boat); the swarm-wide ones come
+    /// through [`MetricsAccumulator::push_swarm`].
+    pub fn push_boats(&mut self, time_s: f64, eta_d: &Vec3, samples: &[BoatSample]) {
+        for ((b, s), offset) in self.boats.iter_mut().zip(samples).zip(&self.offsets) {
+            b.push(time_s, eta_d, offset, &self.k_b, s);
         }
     }
 
@@ -258,6 +335,36 @@ impl MetricsAccumulator {
         stop_reason: Option<String>,
     ) -> Metrics {
         let arr = |v: Vec3| [v.x, v.y, v.z];
+        let mut all = BoatAcc::new();
+        let mut blf_at_start: f64 = 0.0;
+        let mut settled_since = Some(f64::NEG_INFINITY);
+        let mut tau_abs_max = Vec3::zeros();
+        for b in &self.boats {
+            blf_at_start = blf_at_start.max(b.blf_first);
+            tau_abs_max = tau_abs_max.sup(&b.tau_abs_max);
+            // The swarm has been settled since the last boat settled.
+            settled_since = match (settled_since, b.settled_since) {
+                (Some(a), Some(t)) => Some(a.max(t)),
+                _ => None,
+            };
+            all.blf_max = all.blf_max.max(b.blf_max);
+            all.tau_cmd_abs_max = match (all.tau_cmd_abs_max, b.tau_cmd_abs_max) {
+                (Some(a), Some(c)) => Some(a.sup(&c)),
+                (a, c) => a.or(c),
+            };
+            all.tau_cmd_missing |= b.tau_cmd_missing;
+            all.err_sum += b.err_sum;
+            all.err_count += b.err_count;
+            all.err_max = match (all.err_max, b.err_max) {
+                (Some(a), Some(e)) => Some(a.max(e)),
+                (a, e) => a.or(e),
+            };
+            all.vel.merge(&b.vel);
+            all.lumped.merge(&b.lumped);
+        }
+        if self.samples == 0 || self.boats.is_empty() {
+            settled_since = None;
+        }
         Metrics {
             law: law.to_owned(),
             saturated,
@@ -269,23 +376,23 @@ impl MetricsAccumulator {
             wall_time_s,
             completed,
             stop_reason,
-            blf_ratio_max: self.blf_max,
-            blf_ratio_at_start: self.blf_at_start,
-            barrier_kept: self.blf_max < 1.0,
-            tau_abs_max: arr(self.tau_abs_max),
+            blf_ratio_max: all.blf_max,
+            blf_ratio_at_start: blf_at_start,
+            barrier_kept: all.blf_max < 1.0,
+            tau_abs_max: arr(tau_abs_max),
             tau_limit: arr(self.tau_limit),
-            tau_cmd_abs_max: if self.tau_cmd_missing {
+            tau_cmd_abs_max: if all.tau_cmd_missing {
                 None
             } else {
-                self.tau_cmd_abs_max.map(arr)
+                all.tau_cmd_abs_max.map(arr)
             },
-            pos_err_after_50s_max_m: self.err_max,
-            pos_err_after_50s_mean_m: (self.err_count > 0)
-                .then(|| self.err_sum / self.err_count as f64),
-            settle_time_5cm_s: self.settled_since,
+            pos_err_after_50s_max_m: all.err_max,
+            pos_err_after_50s_mean_m: (all.err_count > 0)
+                .then(|| all.err_sum / all.err_count as f64),
+            settle_time_5cm_s: settled_since,
             pos_err_definition: "x,y: horizontal norm of eta - eta_d - mu".to_owned(),
-            vel_est_rms_after_20s: self.vel.value(),
-            lumped_est_rms_after_20s: self.lumped.value(),
+            vel_est_rms_after_20s: all.vel.value(),
+            lumped_est_rms_after_20s: all.lumped.value(),
             min_separation_m: self.min_sep,
             per_boat: self
                 .names
@@ -551,5 +658,57 @@ mod tests {
         let mut t = trajectory();
         t.boats[0][50].nu = None;
         assert_eq!(t.metrics().vel_est_rms_after_20s, None);
+    }
+
+    proptest::proptest! {
+        /// A boat's figures over a run of instants equal those of the run cut anywhere into
+        /// blocks and merged in order (the pipeline's blocks): exactly for maxima, counts and
+        /// the settling time, to rounding for the sums.
+        #[test]
+        fn block_figures_merged_in_order_equal_the_whole_run(
+            errs in proptest::collection::vec(0.0f64..0.1, 1..200),
+            cuts in proptest::collection::vec(0usize..200, 0..6),
+            z in proptest::collection::vec(-0.6f64..0.6, 200),
+        ) {
+            let k_b = Vec3::new(0.6, 0.6, 0.2);
+            let offset = Vec3::new(1.0, -1.0, 0.0);
+            let eta_d = Vec3::zeros();
+            let at = |k: usize| {
+                let mut s = sample(offset + Vec3::new(errs[k], 0.0, 0.0), errs[k]);
+                s.z1 = Vec3::new(z[k], 0.0, 0.0);
+                s.tau = Vec3::new(z[k], 1.0, 0.0);
+                (k as f64 * 0.5, s)
+            };
+            let n = errs.len();
+            let mut whole = BoatAcc::new();
+            for k in 0..n {
+                let (t, s) = at(k);
+                whole.push(t, &eta_d, &offset, &k_b, &s);
+            }
+            let mut cuts: Vec<usize> = cuts.into_iter().map(|c| c % (n + 1)).collect();
+            cuts.push(0);
+            cuts.push(n);
+            cuts.sort_unstable();
+            let mut merged = BoatAcc::new();
+            for w in cuts.windows(2) {
+                let mut block = BoatAcc::new();
+                for k in w[0]..w[1] {
+                    let (t, s) = at(k);
+                    block.push(t, &eta_d, &offset, &k_b, &s);
+                }
+                merged.merge(&block);
+            }
+            proptest::prop_assert_eq!(merged.samples, whole.samples);
+            proptest::prop_assert_eq!(merged.blf_first, whole.blf_first);
+            proptest::prop_assert_eq!(merged.blf_max, whole.blf_max);
+            proptest::prop_assert_eq!(merged.tau_abs_max, whole.tau_abs_max);
+            proptest::prop_assert_eq!(merged.err_max, whole.err_max);
+            proptest::prop_assert_eq!(merged.err_count, whole.err_count);
+            proptest::prop_assert_eq!(merged.settled_since, whole.settled_since);
+            proptest::prop_assert_eq!(merged.settled_throughout, whole.settled_throughout);
+            proptest::prop_assert_eq!(merged.vel.count, whole.vel.count);
+            proptest::prop_assert!((merged.err_sum - whole.err_sum).abs() <= 1e-12 * whole.err_sum.abs().max(1.0));
+            proptest::prop_assert!((merged.vel.sum_sq - whole.vel.sum_sq).norm() <= 1e-12 * whole.vel.sum_sq.norm().max(1.0));
+        }
     }
 }

@@ -5,11 +5,13 @@
 //! only boats of its own or earlier stages (a directed acyclic graph, such as the paper's chain
 //! 1 -> 2 -> ... -> 6 and 1 -> 6, or the scale lattice), the stages run one behind the other on
 //! their own threads: stage 0 steps its boats over a block of steps and hands the block on;
-//! stage 1 steps its boats over the same block, reading stage 0's poses and estimates from it;
-//! the last stage also feeds the metrics and the log. No stage waits for a later one, so the
-//! threads meet once per block (hundreds of steps), not at every step. Each boat's controller
-//! and plant do the same operations on the same inputs in the same order as on one thread, so
-//! the results are bit-for-bit the same for any number of stages (tested).
+//! stage 1 steps its boats over the same block, reading stage 0's poses and estimates from it.
+//! Each stage sums up its own boats' figures over the block ([`BoatAcc`]); the last stage
+//! merges them, computes what needs every boat at once (the separation) and writes the log. No
+//! stage waits for a later one, so the threads meet once per block (32 steps for the paper),
+//! not at every step. Each boat's controller, plant and figures go through the same operations
+//! on the same inputs in the same order whatever the stages, so the results are bit-for-bit
+//! the same for any number of them (tested), one included.
 //!
 //! Stages are cut from a topological order of the graph (Kahn's algorithm, lowest boat first);
 //! boats on a cycle of the graph, and every boat hearing one, go into the last stage. A graph
@@ -27,6 +29,7 @@ use std::sync::{Mutex, MutexGuard};
 use flotilla_sim::physics::Vessel;
 use indicatif::ProgressBar;
 
+use super::metrics::BoatAcc;
 use super::{wrap_pi, BoatSample, MetricsAccumulator, Trajectory, Vec3};
 use crate::control::{Graph, Reference, ReferencePath, RunningSwarm, Swarm, SwarmError};
 
@@ -104,6 +107,8 @@ struct Block {
     len: usize,
     heard: Vec<Heard>,
     samples: Vec<BoatSample>,
+    /// Per boat, its figures over the block's steps (accumulated by its own stage).
+    figures: Vec<BoatAcc>,
     /// The first failure so far: its step and the lowest failing boat at that step.
     stop: Option<(usize, SwarmError)>,
 }
@@ -271,6 +276,7 @@ pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ende
                     b * n
                 ],
                 samples: vec![BoatSample::default(); b * n],
+                figures: vec![BoatAcc::new(); n],
                 stop: None,
             })
         })
@@ -287,6 +293,8 @@ pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ende
     }
     let env = Env {
         leader: plan.leader,
+        offsets: sink.acc.offsets().to_vec(),
+        k_b: *sink.acc.k_b(),
         blocks: &blocks,
         steps: plan.steps,
         dt_s: plan.dt_s,
@@ -327,6 +335,9 @@ pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ende
 /// What every stage shares.
 struct Env<'a> {
     leader: &'a ReferencePath,
+    /// The boats' offsets and the barrier widths, for the per-boat figures.
+    offsets: Vec<Vec3>,
+    k_b: Vec3,
     blocks: &'a [Mutex<Block>],
     steps: usize,
     dt_s: f64,
@@ -335,6 +346,29 @@ struct Env<'a> {
 }
 
 impl Env<'_> {
+    /// Add a block's per-boat figures to the metrics: the stages' block figures, boat by
+    /// boat, or, if the run stops inside the block, the samples of the steps before the
+    /// failure one by one (an earlier stage's figures run past the step where a later stage
+    /// failed).
+    fn add_figures(&self, block: &Block, acc: &mut MetricsAccumulator) {
+        let n = self.n;
+        match &block.stop {
+            None => {
+                for (i, f) in block.figures.iter().enumerate() {
+                    acc.merge_boat(i, f);
+                }
+            }
+            Some((ks, _)) => {
+                for k in block.first_k..*ks {
+                    let s = k - block.first_k;
+                    let t_s = k as f64 * self.dt_s;
+                    let eta_d = self.leader.sample(t_s).eta_d;
+                    acc.push_boats(t_s, &eta_d, &block.samples[s * n..(s + 1) * n]);
+                }
+            }
+        }
+    }
+
     /// Take blocks from `input`, step `stage` over them and pass them to `output`, until the
     /// block with the last step (or a failure) has passed or a neighbour stage has gone.
     /// The first stage fills a block's steps; the one with a `sink` feeds it.
@@ -361,6 +395,9 @@ impl Env<'_> {
                 block.len = self.block_steps.min(self.steps + 1 - next_k);
                 block.stop = None;
             }
+            for &i in stage.running.members() {
+                block.figures[i] = BoatAcc::new();
+            }
             let mut len = block.len;
             for s in 0..len {
                 let k = block.first_k + s;
@@ -386,12 +423,25 @@ impl Env<'_> {
                     len = s + 1;
                     break;
                 }
+                for &i in stage.running.members() {
+                    block.figures[i].push(
+                        t_s,
+                        &reference.eta_d,
+                        &self.offsets[i],
+                        &self.k_b,
+                        &block.samples[s * n + i],
+                    );
+                }
                 if block.stop.as_ref().is_some_and(|(ks, _)| *ks == k) {
                     break;
                 }
                 if let Some(sink) = sink.as_deref_mut() {
+                    // Per step only what needs every boat at once (the separation, from the
+                    // poses; the samples stay with the stage that wrote them, except on log
+                    // rows). The per-boat figures come block by block, below.
+                    sink.acc
+                        .push_swarm(t_s, block.heard[rows.clone()].iter().map(|h| h.eta));
                     let samples = &block.samples[rows];
-                    sink.acc.push(t_s, &reference.eta_d, samples);
                     if k.is_multiple_of(sink.log_every) {
                         sink.trajectory.push(t_s, reference.eta_d, samples);
                     }
@@ -402,6 +452,9 @@ impl Env<'_> {
                 }
             }
             block.len = len;
+            if let Some(sink) = sink.as_deref_mut() {
+                self.add_figures(block, sink.acc);
+            }
             let done = block.first_k + len > self.steps || block.stop.is_some();
             if done {
                 if let Some((k, e)) = &block.stop {
