@@ -223,26 +223,32 @@ impl BoatAcc {
             return;
         }
         self.samples += later.samples;
-        self.blf_max = self.blf_max.max(later.blf_max);
-        self.tau_abs_max = self.tau_abs_max.sup(&later.tau_abs_max);
-        self.tau_cmd_abs_max = match (self.tau_cmd_abs_max, later.tau_cmd_abs_max) {
-            (Some(a), Some(b)) => Some(a.sup(&b)),
-            (a, b) => a.or(b),
-        };
-        self.tau_cmd_missing |= later.tau_cmd_missing;
-        self.err_sum += later.err_sum;
-        self.err_count += later.err_count;
-        self.err_max = match (self.err_max, later.err_max) {
-            (Some(a), Some(b)) => Some(a.max(b)),
-            (a, b) => a.or(b),
-        };
+        self.add_extremes_and_sums(later);
         // Settled through all of `later`: the settled run started here goes on.
         if !(later.settled_throughout && self.settled_since.is_some()) {
             self.settled_since = later.settled_since;
         }
         self.settled_throughout &= later.settled_throughout;
-        self.vel.merge(&later.vel);
-        self.lumped.merge(&later.lumped);
+    }
+
+    /// Maxima, sums and counts of `other` added to this one's: the same whether `other` is a
+    /// later run of this boat ([`BoatAcc::merge`]) or another boat (the swarm's figures).
+    fn add_extremes_and_sums(&mut self, other: &BoatAcc) {
+        self.blf_max = self.blf_max.max(other.blf_max);
+        self.tau_abs_max = self.tau_abs_max.sup(&other.tau_abs_max);
+        self.tau_cmd_abs_max = match (self.tau_cmd_abs_max, other.tau_cmd_abs_max) {
+            (Some(a), Some(b)) => Some(a.sup(&b)),
+            (a, b) => a.or(b),
+        };
+        self.tau_cmd_missing |= other.tau_cmd_missing;
+        self.err_sum += other.err_sum;
+        self.err_count += other.err_count;
+        self.err_max = match (self.err_max, other.err_max) {
+            (Some(a), Some(b)) => Some(a.max(b)),
+            (a, b) => a.or(b),
+        };
+        self.vel.merge(&other.vel);
+        self.lumped.merge(&other.lumped);
     }
 }
 
@@ -338,29 +344,14 @@ impl MetricsAccumulator {
         let mut all = BoatAcc::new();
         let mut blf_at_start: f64 = 0.0;
         let mut settled_since = Some(f64::NEG_INFINITY);
-        let mut tau_abs_max = Vec3::zeros();
         for b in &self.boats {
             blf_at_start = blf_at_start.max(b.blf_first);
-            tau_abs_max = tau_abs_max.sup(&b.tau_abs_max);
             // The swarm has been settled since the last boat settled.
             settled_since = match (settled_since, b.settled_since) {
                 (Some(a), Some(t)) => Some(a.max(t)),
                 _ => None,
             };
-            all.blf_max = all.blf_max.max(b.blf_max);
-            all.tau_cmd_abs_max = match (all.tau_cmd_abs_max, b.tau_cmd_abs_max) {
-                (Some(a), Some(c)) => Some(a.sup(&c)),
-                (a, c) => a.or(c),
-            };
-            all.tau_cmd_missing |= b.tau_cmd_missing;
-            all.err_sum += b.err_sum;
-            all.err_count += b.err_count;
-            all.err_max = match (all.err_max, b.err_max) {
-                (Some(a), Some(e)) => Some(a.max(e)),
-                (a, e) => a.or(e),
-            };
-            all.vel.merge(&b.vel);
-            all.lumped.merge(&b.lumped);
+            all.add_extremes_and_sums(b);
         }
         if self.samples == 0 || self.boats.is_empty() {
             settled_since = None;
@@ -379,7 +370,7 @@ impl MetricsAccumulator {
             blf_ratio_max: all.blf_max,
             blf_ratio_at_start: blf_at_start,
             barrier_kept: all.blf_max < 1.0,
-            tau_abs_max: arr(tau_abs_max),
+            tau_abs_max: arr(all.tau_abs_max),
             tau_limit: arr(self.tau_limit),
             tau_cmd_abs_max: if all.tau_cmd_missing {
                 None
