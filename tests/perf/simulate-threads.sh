@@ -8,7 +8,7 @@
 #
 #   cargo build --release -p flotilla
 #   tests/perf/simulate-threads.sh 15 400          # ROUNDS DURATION_S
-#   BASE=/tmp/flotilla-old tests/perf/simulate-threads.sh 15 100
+#   BASE=../flotilla-old/target/release/flotilla tests/perf/simulate-threads.sh 15 100
 set -euo pipefail
 ROUNDS=${1:-10} DURATION_S=${2:-400}
 BIN=${BIN:-target/release/flotilla} BASE=${BASE:-}
