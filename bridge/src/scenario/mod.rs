@@ -159,8 +159,7 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<RunResult, ScenarioE
     let mbars: Vec<_> = cfg.boats.iter().map(|b| b.mbar).collect();
     let swarm = Swarm::new(cfg.swarm_params())?;
     for (eta, v) in etas.iter_mut().zip(&vessels) {
-        let e = v.state().eta;
-        *eta = Vec3::new(e.x, e.y, wrap_pi(e.z));
+        *eta = pipeline::measured(v);
     }
 
     let names: Vec<String> = cfg.boats.iter().map(|b| b.name.clone()).collect();
@@ -206,7 +205,6 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<RunResult, ScenarioE
             log_every,
         },
     )?;
-    debug_assert_eq!(ended.stages, stepping_threads(config, options).unwrap_or(0));
     let (stop_reason, k_done) = (ended.stop_reason, ended.k_done);
     let wall_time_s = started.elapsed().as_secs_f64();
     bar.finish_and_clear();

@@ -140,8 +140,7 @@ impl Stage {
     ) -> Result<(), SwarmError> {
         let members = self.running.members();
         for (&i, v) in members.iter().zip(&self.vessels) {
-            let e = v.state().eta;
-            self.etas[i] = Vec3::new(e.x, e.y, wrap_pi(e.z));
+            self.etas[i] = measured(v);
         }
         for &j in &self.heard {
             self.etas[j] = heard[j].eta;
@@ -189,6 +188,12 @@ impl Stage {
     }
 }
 
+/// A plant's pose as its telemetry gives it: heading wrapped to (-pi, pi].
+pub(super) fn measured(v: &Vessel) -> Vec3 {
+    let e = v.state().eta;
+    Vec3::new(e.x, e.y, wrap_pi(e.z))
+}
+
 /// The last stage's outputs: metrics, log, progress.
 pub(super) struct Sink<'a> {
     pub acc: &'a mut MetricsAccumulator,
@@ -217,8 +222,6 @@ pub(super) struct Ended {
     pub k_done: usize,
     /// Why it stopped before `steps`, if it did.
     pub stop_reason: Option<String>,
-    /// Stages (threads) used.
-    pub stages: usize,
 }
 
 fn lock(m: &Mutex<Block>) -> MutexGuard<'_, Block> {
@@ -326,10 +329,7 @@ pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ende
         drop(output);
         end
     });
-    Ok(Ended {
-        stages: stages_used,
-        ..ended
-    })
+    Ok(ended)
 }
 
 /// What every stage shares.
@@ -385,7 +385,6 @@ impl Env<'_> {
         let mut ended = Ended {
             k_done: 0,
             stop_reason: None,
-            stages: 0,
         };
         while let Ok(id) = input.recv() {
             let mut guard = lock(&self.blocks[id]);
