@@ -99,14 +99,17 @@ def test_mavproxy_sees_all_six_boats_and_the_named_values(swarm, tmp_path):
     p = Pty([sys.executable, str(mavproxy), f"--master=udpout:{bridge.gcs}", "--no-state",
              "--source-system=255"], cwd=tmp_path)
     try:
+        # Every boat (sysid:1) and the bridge itself (200:191). "Detected vehicle 200:191"
+        # also matches a pattern of "(\d+):1", so the components are read whole.
+        want = {(b, 1) for b in range(1, 7)} | {(200, 191)}
         seen = set()
         deadline = time.monotonic() + 60
-        while len(seen) < 6 and time.monotonic() < deadline:
-            m = p.expect(r"Detected vehicle (\d+):1", deadline - time.monotonic())
+        while not want <= seen and time.monotonic() < deadline:
+            m = p.expect(r"Detected vehicle (\d+):(\d+) on link", deadline - time.monotonic())
             if not m:
                 break
-            seen.add(int(m.group(1)))
-        assert seen == {1, 2, 3, 4, 5, 6}, (seen, p.buf[-2000:])
+            seen.add((int(m.group(1)), int(m.group(2))))
+        assert seen == want, (sorted(seen), p.buf[-2000:])
         # The bridge is a vehicle of its own (200:191); MAVProxy shows the status of one.
         p.send("vehicle 200:191")
         m = None
