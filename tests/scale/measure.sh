@@ -13,6 +13,8 @@
 #   PERF=1 tests/scale/measure.sh 1000 2 20 out/scale     # also `perf record` the bridge
 #   BRIDGE_ARGS="--threads 1" tests/scale/measure.sh ...   # extra `flotilla run` flags
 #   SIM_ARGS="--boot-spread-s 1" tests/scale/measure.sh ... # extra `flotilla-sim` flags
+#   NICE_BRIDGE="chrt -f 20" PROBE_SCHED="chrt -f 30" PROBE=20 tests/scale/measure.sh ...
+#                                # bridge and probe at real-time priority (SCHED_FIFO, root)
 #
 # Ports: the simulator listens on SIM_PORT.. (default 20000), the probe on RELAY_PORT..
 # (default 40000). Every process started here is stopped here, by its own PID.
@@ -22,7 +24,9 @@ HZ=${HZ:-20} SETTLE_S=${SETTLE_S:-5} PROBE=${PROBE:-0} PERF=${PERF:-0}
 SIM_PORT=${SIM_PORT:-20000} RELAY_PORT=${RELAY_PORT:-40000}
 BIN=${BIN:-target/release} BRIDGE_ARGS=${BRIDGE_ARGS:-} SIM_ARGS=${SIM_ARGS:-}
 # The bridge runs at normal priority by default: under `nice` its latency measures the other
-# load on the machine more than itself. NICE_BRIDGE=nice to be polite instead.
+# load on the machine more than itself. NICE_BRIDGE=nice to be polite instead, or
+# NICE_BRIDGE="chrt -f 20" for real-time priority, as on a boat's companion computer
+# (docs/operations.md, "Starting").
 NICE_BRIDGE=${NICE_BRIDGE:-}
 RUN="$OUT/n${N}-d${D}"
 mkdir -p "$RUN"
@@ -49,7 +53,8 @@ if [ "$PROBE" -gt 0 ]; then
   # Above the bridge and the simulator in priority (PROBE_NICE, default -5; without the right
   # to raise priority nice warns and runs it at normal priority): the probe measures them, and
   # three processes on two cores otherwise put its own wake-ups into every sample.
-  nice -n "${PROBE_NICE:--5}" "$BIN/latency-probe" --boats "$PROBE" --listen "127.0.0.1:$RELAY_PORT" \
+  # PROBE_SCHED replaces the `nice` prefix, e.g. "chrt -f 30" (above a real-time bridge).
+  ${PROBE_SCHED:-nice -n "${PROBE_NICE:--5}"} "$BIN/latency-probe" --boats "$PROBE" --listen "127.0.0.1:$RELAY_PORT" \
     --forward "127.0.0.1:$SIM_PORT" --duration-s 100000 --out "$RUN/outside.json" \
     >"$RUN/probe.out" 2>"$RUN/probe.err" &
   PROBE_PID=$!
