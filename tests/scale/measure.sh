@@ -79,6 +79,9 @@ cpu() { awk '{print $14 + $15}' "/proc/$1/stat"; }
 LOAD0=$(cut -d' ' -f1 /proc/loadavg)
 kill -USR1 "$BR"   # the inside (and outside) latency window starts now
 [ -n "${PROBE_PID:-}" ] && kill -USR1 "$PROBE_PID"
+# The machine's busy and stolen ticks (/proc/stat), for the share the hypervisor took.
+ticks() { awk '/^cpu / {print $2 + $3 + $4 + $7 + $8, $9}' /proc/stat; }
+read -r BUSY0 STEAL0 < <(ticks)
 W0=$(date +%s.%N) S0=$(cpu $SIM) B0=$(cpu $BR)
 if [ "$PERF" = 1 ]; then
   perf record -F 499 -g -p "$BR" -o "$RUN/perf-bridge.data" -- sleep "$WINDOW_S" \
@@ -87,6 +90,7 @@ if [ "$PERF" = 1 ]; then
 fi
 sleep "$WINDOW_S"
 W1=$(date +%s.%N) S1=$(cpu $SIM) B1=$(cpu $BR)
+read -r BUSY1 STEAL1 < <(ticks)
 INSIDE_END=$(date +%s.%N)
 LOAD1=$(cut -d' ' -f1 /proc/loadavg)
 [ -n "${PERF_PID:-}" ] && wait "$PERF_PID" || true
@@ -103,9 +107,10 @@ SIM=
 
 python3 - "$RUN" "$N" "$D" "$HZ" "$W0" "$W1" "$S0" "$S1" "$B0" "$B1" "$TCK" "$SIM_RSS" \
   "$BR_RSS" "$LOAD0" "$LOAD1" "$T_START" "$T_LEADER" "$OUT/results.csv" "$LEADER" \
-  "$SIM_ARGS $BRIDGE_ARGS" <<'EOF'
+  "$SIM_ARGS $BRIDGE_ARGS" "$((BUSY1 - BUSY0))" "$((STEAL1 - STEAL0))" <<'EOF'
 import json, os, sys
-run, n, d, hz, w0, w1, s0, s1, b0, b1, tck, srss, brss, l0, l1, ts, tl, csv, leader, extra = sys.argv[1:]
+run, n, d, hz, w0, w1, s0, s1, b0, b1, tck, srss, brss, l0, l1, ts, tl, csv, leader, extra, \
+    busy, stolen = sys.argv[1:]
 n, d, hz, tck = int(n), int(d), float(hz), int(tck)
 wall = float(w1) - float(w0)
 sim_cpu = (int(s1) - int(s0)) / tck / wall
@@ -136,6 +141,8 @@ row = {
     "in_p999_us": inside["p999_us"], "in_max_us": inside["max_us"],
     "poses_per_boat_s": round(inside["samples"] / n / max(wall, 1e-9), 2),
     "load_start": float(l0), "load_end": float(l1),
+    # CPU time the hypervisor gave to others while this machine wanted it, over the window.
+    "steal_pct": round(100 * int(stolen) / max(int(busy) + int(stolen), 1), 1),
 }
 row.update({k: (round(v, 1) if isinstance(v, float) else v) for k, v in outside.items()})
 print(json.dumps(row))
