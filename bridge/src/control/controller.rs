@@ -153,31 +153,94 @@ impl State {
     }
 }
 
-/// The states one RK4 stage works on: everything but W, which is carried as (a, q).
+/// The states the RK4 stages work on: the observer and W, which is carried as (a, q). The
+/// differentiator (or NADSC's filter) and the ADS are linear, time-invariant and decoupled
+/// from these with their inputs held, so their RK4 step is a fixed linear map ([`LinMaps`]).
 #[derive(Debug, Clone, Copy)]
 struct Stage {
     eta_hat: Vec3,
     nu_hat: Vec3,
     q: Vec3,
     a: f64,
-    nu_r: Vec3,
-    nu_rd: Vec3,
-    beta: Vec3,
 }
 
 impl Stage {
-    /// `self = x + k h`, in place (a `Stage` is 152 bytes: returning one by value costs a
-    /// `memcpy` per RK4 stage).
+    /// `self = x + k h`, in place (no `Stage` returned by value per RK4 stage).
     #[inline(always)]
     fn set_axpy(&mut self, x: &Stage, k: &Stage, h: f64) {
         self.eta_hat = x.eta_hat + k.eta_hat * h;
         self.nu_hat = x.nu_hat + k.nu_hat * h;
         self.q = x.q + k.q * h;
         self.a = x.a + k.a * h;
-        self.nu_r = x.nu_r + k.nu_r * h;
-        self.nu_rd = x.nu_rd + k.nu_rd * h;
-        self.beta = x.beta + k.beta * h;
     }
+}
+
+/// One RK4 step of `x' = A x + B u`, `u` held, is `x+ = M x + N u` with
+/// `M = I + hA (I + hA/2 (I + hA/3 (I + hA/4)))` and `N = h (I + hA/2 (I + hA/3 (I + hA/4))) B`
+/// (the four stages multiplied out; equal to the staged RK4 up to rounding). Used for the
+/// SOLTD (Eq. 48, per axis `A = [0 1; -r^2 -2r]`, `B = [0; r^2]`), NADSC's filter
+/// (`A = -1/iota`, `B = 1/iota`) and the ADS (Eq. 44, per axis `A = -l1`, `B = 1` on
+/// `Mbar^-1 (tau - tau_c)`), for the sub-step `hs` they were made for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct LinMaps {
+    hs: f64,
+    /// SOLTD (or, for NADSC, the filter in `td_m[0][0]`, `td_n[0]`).
+    td_m: [[f64; 2]; 2],
+    td_n: [f64; 2],
+    /// ADS, per axis.
+    ads_m: Vec3,
+    ads_n: Vec3,
+}
+
+impl LinMaps {
+    fn new(hs: f64, law: Law, r: f64, l1: &Vec3) -> Self {
+        let (td_m, td_n) = match law {
+            Law::Proposed => {
+                let a = nalgebra::Matrix2::new(0.0, 1.0, -r * r, -2.0 * r);
+                let b = nalgebra::Vector2::new(0.0, r * r);
+                let (m, n) = rk4_map(&(a * hs), hs);
+                let n = n * b;
+                (
+                    [[m[(0, 0)], m[(0, 1)]], [m[(1, 0)], m[(1, 1)]]],
+                    [n[0], n[1]],
+                )
+            }
+            Law::Nadsc => {
+                let (m, n) = rk4_map_scalar(-r * hs, hs);
+                ([[m, 0.0], [0.0, 1.0]], [n * r, 0.0])
+            }
+        };
+        let mut ads_m = Vec3::zeros();
+        let mut ads_n = Vec3::zeros();
+        for l in 0..3 {
+            let (m, n) = rk4_map_scalar(-l1[l] * hs, hs);
+            ads_m[l] = m;
+            ads_n[l] = n;
+        }
+        Self {
+            hs,
+            td_m,
+            td_n,
+            ads_m,
+            ads_n,
+        }
+    }
+}
+
+/// `(M, N / B)` of [`LinMaps`] for `z = hA` (2 x 2).
+fn rk4_map(
+    z: &nalgebra::Matrix2<f64>,
+    hs: f64,
+) -> (nalgebra::Matrix2<f64>, nalgebra::Matrix2<f64>) {
+    let i = nalgebra::Matrix2::identity();
+    let s = i + z * 0.5 * (i + z * (1.0 / 3.0) * (i + z * 0.25));
+    (i + z * s, s * hs)
+}
+
+/// The same for a scalar `z = hA`.
+fn rk4_map_scalar(z: f64, hs: f64) -> (f64, f64) {
+    let s = 1.0 + z * 0.5 * (1.0 + z * (1.0 / 3.0) * (1.0 + z * 0.25));
+    (1.0 + z * s, s * hs)
 }
 
 /// Inputs held over one integration interval (constant products precomputed).
@@ -209,9 +272,10 @@ pub struct Controller {
     links: BoatLinks,
     mu: Vec3,
     mbar_inv: Mat3,
-    /// SOLTD constants `r^2` and `2 r` (r = 1 / iota), computed once.
-    r_sq: f64,
-    two_r: f64,
+    /// r = 1 / iota (SOLTD, NADSC filter).
+    r: f64,
+    /// The linear parts' RK4 maps for the last sub-step length (remade when it changes).
+    maps: LinMaps,
     layer: RbfLayer,
     history: PoseHistory,
     /// Grid samples pushed into `history` since t = 0.
@@ -300,8 +364,8 @@ impl Controller {
             links,
             mu,
             mbar_inv,
-            r_sq: r * r,
-            two_r: 2.0 * r,
+            r,
+            maps: LinMaps::new(params.internal_step_s, params.law, r, &params.gains.l1),
             layer,
             history,
             grid_index: 0,
@@ -597,6 +661,9 @@ impl Controller {
         let step = self.params.internal_step_s;
         let n_sub = ceil_at_least_one(dt_s / step - 1e-9);
         let hs = dt_s / n_sub as f64;
+        if self.maps.hs != hs {
+            self.maps = LinMaps::new(hs, self.params.law, self.r, &self.params.gains.l1);
+        }
         let tau = self.tau_applied;
         let minv_tau = self.mbar_inv * tau;
         let start = self.prev.unwrap_or(Sample {
@@ -715,11 +782,9 @@ impl Controller {
             nu_hat: st.nu_hat,
             q: Vec3::zeros(),
             a: 1.0,
-            nu_r: st.nu_r,
-            nu_rd: st.nu_rd,
-            beta: st.beta,
         };
-        // Stages written in place (no 152-byte moves).
+        let (nu_r0, nu_rd0, beta0) = (st.nu_r, st.nu_rd, st.beta);
+        // Stages written in place (no moves).
         let (mut k1, mut k2, mut k3, mut k4, mut x) = (s0, s0, s0, s0, s0);
         self.deriv(&s0, held, &c0, hh, &mut k1);
         x.set_axpy(&s0, &k1, hs / 2.0);
@@ -742,9 +807,26 @@ impl Controller {
             &k4.eta_hat,
         );
         st.nu_hat = comb(&s0.nu_hat, &k1.nu_hat, &k2.nu_hat, &k3.nu_hat, &k4.nu_hat);
-        st.nu_r = comb(&s0.nu_r, &k1.nu_r, &k2.nu_r, &k3.nu_r, &k4.nu_r);
-        st.nu_rd = comb(&s0.nu_rd, &k1.nu_rd, &k2.nu_rd, &k3.nu_rd, &k4.nu_rd);
-        st.beta = comb(&s0.beta, &k1.beta, &k2.beta, &k3.beta, &k4.beta);
+        let m = &self.maps;
+        debug_assert_eq!(m.hs, hs);
+        match self.params.law {
+            Law::Proposed => {
+                let [[m00, m01], [m10, m11]] = m.td_m;
+                let [n0, n1] = m.td_n;
+                for l in 0..3 {
+                    let (x, v, u) = (nu_r0[l], nu_rd0[l], held.alpha[l]);
+                    st.nu_r[l] = m00 * x + m01 * v + n0 * u;
+                    st.nu_rd[l] = m10 * x + m11 * v + n1 * u;
+                }
+                st.beta = m.ads_m.component_mul(&beta0) + m.ads_n.component_mul(&held.minv_ads);
+            }
+            Law::Nadsc => {
+                // nu_rd and beta stay (zero).
+                st.nu_r = nu_r0 * m.td_m[0][0] + held.alpha * m.td_n[0];
+                st.nu_rd = nu_rd0;
+                st.beta = beta0;
+            }
+        }
         if network {
             let q = comb(&s0.q, &k1.q, &k2.q, &k3.q, &k4.q);
             let a = 1.0 + (k1.a + (k2.a + k3.a) * 2.0 + k4.a) * sixth;
@@ -764,8 +846,8 @@ impl Controller {
     }
 
     /// Right-hand side of Eqs. 22-24 (observer and weights, in the (a, q) form of
-    /// [`Controller::rk4`]), 48 (SOLTD) or the NADSC filter, and 44 (ADS), inputs held;
-    /// written into `out`.
+    /// [`Controller::rk4`]), inputs held; written into `out`. The SOLTD (Eq. 48) or the NADSC
+    /// filter and the ADS (Eq. 44) are stepped by [`LinMaps`].
     #[inline(always)]
     fn deriv(&self, s: &Stage, held: &Held<'_>, c0: &Vec3, hh: f64, out: &mut Stage) {
         let g = &self.params.gains;
@@ -781,18 +863,6 @@ impl Controller {
         } else {
             out.q = Vec3::zeros();
             out.a = 0.0;
-        }
-        match self.params.law {
-            Law::Proposed => {
-                out.nu_r = s.nu_rd;
-                out.nu_rd = -(s.nu_r - held.alpha) * self.r_sq - s.nu_rd * self.two_r;
-                out.beta = -g.l1.component_mul(&s.beta) + held.minv_ads;
-            }
-            Law::Nadsc => {
-                out.nu_r = (held.alpha - s.nu_r) / g.iota_s;
-                out.nu_rd = Vec3::zeros();
-                out.beta = Vec3::zeros();
-            }
         }
     }
 
@@ -946,6 +1016,81 @@ mod tests {
         BoatLinks {
             leader_weight: 1.0,
             neighbours: vec![],
+        }
+    }
+
+    /// The staged RK4 of `x' = A x + B u` (u held), written out as in [`Controller::rk4`].
+    fn rk4_staged(
+        a: &nalgebra::Matrix2<f64>,
+        b: &nalgebra::Vector2<f64>,
+        x: &nalgebra::Vector2<f64>,
+        u: f64,
+        h: f64,
+    ) -> nalgebra::Vector2<f64> {
+        let f = |x: &nalgebra::Vector2<f64>| a * x + b * u;
+        let k1 = f(x);
+        let k2 = f(&(x + k1 * (h / 2.0)));
+        let k3 = f(&(x + k2 * (h / 2.0)));
+        let k4 = f(&(x + k3 * h));
+        x + (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0)
+    }
+
+    #[test]
+    fn linear_maps_are_the_staged_rk4() {
+        // SOLTD, NADSC's filter and the ADS at r h = 1 (the default), 0.5 and 0.05, over 200
+        // steps of a changing input: the map and the four stages agree to rounding.
+        let (r, l1) = (1000.0, Vec3::new(2.0, 0.5, 40.0));
+        for hs in [1e-3, 5e-4, 5e-5] {
+            let td = LinMaps::new(hs, Law::Proposed, r, &l1);
+            let filt = LinMaps::new(hs, Law::Nadsc, r, &l1);
+            let a_td = nalgebra::Matrix2::new(0.0, 1.0, -r * r, -2.0 * r);
+            let b_td = nalgebra::Vector2::new(0.0, r * r);
+            let a_f = nalgebra::Matrix2::new(-r, 0.0, 0.0, 0.0);
+            let b_f = nalgebra::Vector2::new(r, 0.0);
+            let (mut x_td, mut y_td) = (nalgebra::Vector2::new(0.3, -2.0), (0.3, -2.0));
+            let (mut x_f, mut y_f) = (nalgebra::Vector2::new(-0.7, 0.0), -0.7);
+            let (mut x_b, mut y_b) = (Vec3::new(1.0, -3.0, 0.2), Vec3::new(1.0, -3.0, 0.2));
+            for k in 0..200 {
+                let u = (k as f64 * 0.37).sin() * 2.0;
+                x_td = rk4_staged(&a_td, &b_td, &x_td, u, hs);
+                let [[m00, m01], [m10, m11]] = td.td_m;
+                y_td = (
+                    m00 * y_td.0 + m01 * y_td.1 + td.td_n[0] * u,
+                    m10 * y_td.0 + m11 * y_td.1 + td.td_n[1] * u,
+                );
+                x_f = rk4_staged(&a_f, &b_f, &x_f, u, hs);
+                y_f = filt.td_m[0][0] * y_f + filt.td_n[0] * u;
+                for l in 0..3 {
+                    let a = nalgebra::Matrix2::new(-l1[l], 0.0, 0.0, 0.0);
+                    let b = nalgebra::Vector2::new(1.0, 0.0);
+                    let xb = rk4_staged(&a, &b, &nalgebra::Vector2::new(x_b[l], 0.0), u, hs);
+                    x_b[l] = xb[0];
+                    y_b[l] = td.ads_m[l] * y_b[l] + td.ads_n[l] * u;
+                }
+                let close = |p: f64, q: f64| (p - q).abs() <= 1e-12 * (1.0 + p.abs().max(q.abs()));
+                assert!(
+                    close(x_td[0], y_td.0) && close(x_td[1], y_td.1),
+                    "SOLTD at hs {hs}, step {k}: {x_td:?} vs {y_td:?}"
+                );
+                assert!(
+                    close(x_f[0], y_f),
+                    "filter at hs {hs}, step {k}: {} vs {y_f}",
+                    x_f[0]
+                );
+                for l in 0..3 {
+                    assert!(close(x_b[l], y_b[l]), "ADS axis {l} at hs {hs}, step {k}");
+                }
+            }
+            // NADSC leaves nu_rd and beta where they are.
+            assert_eq!(
+                (
+                    filt.td_m[0][1],
+                    filt.td_m[1][0],
+                    filt.td_m[1][1],
+                    filt.td_n[1]
+                ),
+                (0.0, 0.0, 1.0, 0.0)
+            );
         }
     }
 
