@@ -210,8 +210,13 @@ impl Run {
             return Some(Vec3::zeros());
         };
         let eta_law = if delay_s > 0.0 {
-            side.predictor
-                .predict(leader_t_s, &eta, delay_s, &side.f_hat)
+            side.predictor.predict(
+                leader_t_s,
+                &eta,
+                leader_t_s - heading_age_s,
+                delay_s,
+                &side.f_hat,
+            )
         } else {
             eta
         };
@@ -472,12 +477,14 @@ fn issue5(seed: u64, loop_delay_s: f64, variant: Variant, att_offset_ms: [u64; 6
     }
 }
 
-/// The reproduction: with the predictor alone (the runtime before the fix) 20 % loss and
-/// 100 ms each way break a heading barrier, as in tests/tests/e2e_faults.rs (boat 4 or 6).
+/// The reproduction: without the loop-delay compensation (`loop_delay_s = 0`) 20 % loss and
+/// 100 ms each way break a heading barrier, as in tests/tests/e2e_faults.rs (boat 4 or 6):
+/// 51 of 100 seeds. (The predictor alone, before its yaw rate was taken over the headings' own
+/// instants, broke 3 of 3; after, 3 of 100: docs/reliability.md.)
 #[test]
-fn predictor_alone_breaks_the_heading_barrier_with_loss_and_delay() {
+fn without_compensation_loss_and_delay_break_the_heading_barrier() {
     let broken: Vec<_> = (1..=3)
-        .filter_map(|seed| run(issue5(seed, 0.2, Variant::BASELINE, [0; 6])).broken)
+        .filter_map(|seed| run(issue5(seed, 0.0, Variant::BASELINE, [0; 6])).broken)
         .collect();
     assert!(broken.len() >= 2, "broken in {broken:?}");
     assert!(
@@ -486,20 +493,22 @@ fn predictor_alone_breaks_the_heading_barrier_with_loss_and_delay() {
     );
 }
 
-/// Issue 5's figure in process, what the runtime does now (stale-heading poses not stepped,
-/// the neighbours reading the predicted pose, every setpoint sent twice): 10 seeds of 60 s,
-/// five with the streams in phase and five with two boats' ATTITUDE out of phase (as seen in
-/// an e2e run): the barrier holds and the error after 30 s stays under 2 cm.
+/// Issue 5's figure in process, what the runtime does now (the predictor's yaw rate over the
+/// headings' own instants, stale-heading poses not stepped, the neighbours reading the
+/// predicted pose, every setpoint sent twice; `loop_delay_s = 0.2`, the model's round trip):
+/// 60 seeds of 60 s, a third each with the streams in phase, with two boats' ATTITUDE out of
+/// phase (as seen in an e2e run) and with every boat's out of phase. The barrier holds with a
+/// fifth of it to spare (blf_ratio < 0.8: the real-time runs add jitter on top), and the error
+/// after 30 s stays under 2 cm. Measured over 300 such runs: blf_ratio max 0.50-0.62, mean
+/// 0.31-0.36 per phase set; with the yaw rate differenced over the positions' instants 0.85-0.98
+/// (9 of 300 over 0.8, one broken), mean 0.49-0.52 (docs/reliability.md).
 #[test]
 fn loss_20pc_delay_100ms_keeps_the_barrier_and_bounds_the_error() {
-    for seed in 1..=10 {
-        let offsets = if seed <= 5 {
-            [0; 6]
-        } else {
-            [0, 0, 0, 16, 1, 0]
-        };
+    const PHASES: [[u64; 6]; 3] = [[0; 6], [0, 0, 0, 16, 1, 0], [5, 10, 15, 3, 8, 12]];
+    for seed in 1..=60 {
+        let offsets = PHASES[(seed % 3) as usize];
         let o = run(issue5(seed, 0.2, Variant::RUNTIME, offsets));
-        assert!(o.broken.is_none() && o.blf_max < 1.0, "seed {seed}: {o:?}");
+        assert!(o.broken.is_none() && o.blf_max < 0.8, "seed {seed}: {o:?}");
         assert!(o.err_after_30s_m < 0.02, "seed {seed}: {o:?}");
     }
 }

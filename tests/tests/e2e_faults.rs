@@ -386,11 +386,14 @@ fn print_summary(name: &str, rows: &[Row], after_s: f64) {
 /// What holds it (runtime::boat::try_control, docs/reliability.md): a position whose ATTITUDE
 /// was lost is not stepped (its stale heading, through the predictor's two-pose velocity, was
 /// a yaw rate error times the delay), the neighbours read each boat's predicted pose, and
-/// every setpoint is sent twice. In process: bridge/tests/runtime_link_faults.rs.
+/// every setpoint is sent twice, and the predictor's yaw rate is taken over the headings' own
+/// instants. In process: bridge/tests/runtime_link_faults.rs.
 #[test]
 fn faults_loss_20pc_delay_100ms_keeps_barrier_and_bounds_error() {
-    // Measured 04:09-04:12 UTC, debug build, load 2.5-4: blf_ratio max 0.547 / 0.758 / 0.618,
-    // error after 30 s 17.2 / 23.1 / 19.9 mm; the bound leaves room for a loaded machine.
+    // Measured 2026-12-18 14:20-14:40 UTC, debug build, 5 runs: blf_ratio max 0.34-0.52, error
+    // after 30 s 9.9-13.2 mm (with the heading differenced over the positions' instants
+    // 0.55-0.68 and 17-27 mm, and broken in two of three CI runs); the bound leaves room for a
+    // loaded machine.
     let edits = [("loop_delay_s = 0.0", "loop_delay_s = 0.21")];
     loss_and_delay("loss-delay", 0.2, 100, &edits, 0.05);
 }

@@ -1232,8 +1232,13 @@ impl Boat {
             self.predictor.reset();
         }
         let eta_law = if delay_s > 0.0 {
-            self.predictor
-                .predict(leader_t_s, &eta, delay_s, &self.f_hat)
+            self.predictor.predict(
+                leader_t_s,
+                &eta,
+                leader_t_s - heading_age_s,
+                delay_s,
+                &self.f_hat,
+            )
         } else {
             eta
         };

@@ -18,12 +18,22 @@ const HISTORY: usize = 512;
 /// Sub-step of the prediction (s).
 const STEP_S: f64 = 0.005;
 
+/// A pose the law was run on: its position's leader time, and its heading's.
+#[derive(Debug, Clone, Copy)]
+struct Sample {
+    t_s: f64,
+    eta: Vec3,
+    heading_t_s: f64,
+}
+
 /// The forces sent, with the leader time of the pose each was computed on.
 #[derive(Debug, Clone)]
 pub struct Predictor {
     mbar_inv: Mat3,
     sent: VecDeque<(f64, Vec3)>,
-    last_pose: Option<(f64, Vec3)>,
+    last_pose: Option<Sample>,
+    /// The yaw rate estimated at the last pose's heading instant (rad/s).
+    r_last: f64,
     /// Vehicle time (ms) of the ATTITUDE whose heading the last pose stepped on had.
     heading_ms: Option<u32>,
 }
@@ -36,6 +46,7 @@ impl Predictor {
             mbar_inv: mbar.try_inverse().unwrap_or_else(Mat3::zeros),
             sent: VecDeque::with_capacity(HISTORY),
             last_pose: None,
+            r_last: 0.0,
             heading_ms: None,
         }
     }
@@ -44,6 +55,7 @@ impl Predictor {
     pub fn reset(&mut self) {
         self.sent.clear();
         self.last_pose = None;
+        self.r_last = 0.0;
         self.heading_ms = None;
     }
 
@@ -79,28 +91,60 @@ impl Predictor {
     }
 
     /// The pose at `t_s + delay_s` predicted from the pose `eta` measured at `t_s` (heading
-    /// continuous), with `f_hat` the observer's lumped estimate (body frame). Records `eta` for the next call's velocity. Without a previous pose, or with
-    /// `delay_s <= 0`, the measured pose itself.
-    pub fn predict(&mut self, t_s: f64, eta: &Vec3, delay_s: f64, f_hat: &Vec3) -> Vec3 {
-        let last = self.last_pose.replace((t_s, *eta));
-        let Some((t_prev, eta_prev)) = last else {
+    /// continuous), with `f_hat` the observer's lumped estimate (body frame). The heading may be
+    /// of an earlier instant `heading_t_s` than the position (its own ATTITUDE was lost, or the
+    /// two streams are out of phase): the yaw rate is taken over the headings' own instants
+    /// and the heading moved on to `t_s` with it. Differenced over the positions' instants
+    /// instead, a heading 80 ms old followed by a fresh one read as a yaw rate error of
+    /// 0.4 rad/s, 0.09 rad at t + D: the spike that broke a heading barrier with 20 % loss
+    /// (docs/reliability.md). Records the sample for the next call's velocity. Without a
+    /// previous pose, or with `delay_s <= 0`, the measured pose itself.
+    pub fn predict(
+        &mut self,
+        t_s: f64,
+        eta: &Vec3,
+        heading_t_s: f64,
+        delay_s: f64,
+        f_hat: &Vec3,
+    ) -> Vec3 {
+        let last = self.last_pose.replace(Sample {
+            t_s,
+            eta: *eta,
+            heading_t_s,
+        });
+        let Some(prev) = last else {
             return *eta;
         };
-        let h = t_s - t_prev;
+        let h = t_s - prev.t_s;
         if delay_s <= 0.0 || h <= 0.0 {
             return *eta;
         }
         // Body velocity at the middle of the last interval, then moved on to t_s.
-        let psi_mid = 0.5 * (eta_prev.z + eta.z);
+        let psi_mid = 0.5 * (prev.eta.z + eta.z);
         let (s, c) = psi_mid.sin_cos();
-        let d = (eta - eta_prev) / h;
+        let d = (eta - prev.eta) / h;
         let nu_mid = Vec3::new(c * d.x + s * d.y, -s * d.x + c * d.y, d.z);
         let mbar_inv = self.mbar_inv;
         let accel = |tau: Vec3| mbar_inv * (tau + f_hat);
         let mut nu = nu_mid + accel(self.acting(t_s - 0.5 * h, delay_s)) * (0.5 * h);
+        // The yaw rate at the heading's instant: over the headings' interval, or (the same
+        // heading again) the last one.
+        let hh = heading_t_s - prev.heading_t_s;
+        let r_head = if hh > 0.0 {
+            (eta.z - prev.eta.z) / hh
+                + accel(self.acting(heading_t_s - 0.5 * hh, delay_s)).z * (0.5 * hh)
+        } else {
+            self.r_last
+        };
+        self.r_last = r_head;
+        // From the heading's instant to the position's (back, for a heading of a later one).
+        let age = t_s - heading_t_s;
+        let a_r = accel(self.acting(heading_t_s + 0.5 * age, delay_s)).z;
+        let mut pose = *eta;
+        pose.z += (r_head + 0.5 * a_r * age) * age;
+        nu.z = r_head + a_r * age;
         let n = (delay_s / STEP_S).ceil().max(1.0);
         let hs = delay_s / n;
-        let mut pose = *eta;
         for k in 0..n as usize {
             let t_k = t_s + k as f64 * hs;
             let a = accel(self.acting(t_k + 0.5 * hs, delay_s));
@@ -124,8 +168,8 @@ mod tests {
     fn without_delay_or_history_the_pose_is_the_measurement() {
         let mut p = predictor();
         let eta = Vec3::new(1.0, 2.0, 0.3);
-        assert_eq!(p.predict(0.0, &eta, 0.2, &Vec3::zeros()), eta);
-        assert_eq!(p.predict(0.02, &eta, 0.0, &Vec3::zeros()), eta);
+        assert_eq!(p.predict(0.0, &eta, 0.0, 0.2, &Vec3::zeros()), eta);
+        assert_eq!(p.predict(0.02, &eta, 0.02, 0.0, &Vec3::zeros()), eta);
     }
 
     #[test]
@@ -136,8 +180,8 @@ mod tests {
         let v = Vec3::new(0.5 * psi.cos(), 0.5 * psi.sin(), 0.0);
         let e0 = Vec3::new(0.0, 0.0, psi);
         let e1 = e0 + v * 0.02;
-        p.predict(0.0, &e0, 0.2, &Vec3::zeros());
-        let got = p.predict(0.02, &e1, 0.2, &Vec3::zeros());
+        p.predict(0.0, &e0, 0.0, 0.2, &Vec3::zeros());
+        let got = p.predict(0.02, &e1, 0.02, 0.2, &Vec3::zeros());
         let want = e1 + v * 0.2;
         assert!((got - want).norm() < 1e-12, "{got} vs {want}");
     }
@@ -150,11 +194,39 @@ mod tests {
         let mut p = predictor();
         let e = Vec3::zeros();
         p.sent(0.0, Vec3::new(2.0, 0.0, 0.0));
-        p.predict(0.08, &e, 0.2, &Vec3::zeros());
-        let got = p.predict(0.1, &e, 0.2, &Vec3::zeros());
+        p.predict(0.08, &e, 0.08, 0.2, &Vec3::zeros());
+        let got = p.predict(0.1, &e, 0.1, 0.2, &Vec3::zeros());
         let want = 0.5 * (2.0 / 25.8) * 0.01;
         assert!((got.x - want).abs() < 1e-6, "{} vs {want}", got.x);
         assert!(got.y.abs() < 1e-15 && got.z.abs() < 1e-15);
+    }
+
+    #[test]
+    fn an_older_heading_is_moved_on_by_its_own_instants() {
+        // Turning in place at 0.1 rad/s, no force. The pose of t = 0.12 s carries the heading
+        // of 0.04 s (its ATTITUDE lost), the next one a fresh heading again, then one whose
+        // heading is of a later instant (the streams out of phase). Every prediction is the
+        // heading at t + 0.2 s. Differenced over the positions' instants instead, the old
+        // heading read as 0.02 rad/s and the fresh one after it as 0.5 rad/s.
+        let r = 0.1;
+        let mut p = predictor();
+        let pose = |psi: f64| Vec3::new(3.0, -1.0, psi);
+        for (t, t_head) in [
+            (0.0, 0.0),
+            (0.02, 0.02),
+            (0.12, 0.04),
+            (0.14, 0.14),
+            (0.16, 0.176),
+        ] {
+            let got = p.predict(t, &pose(r * t_head), t_head, 0.2, &Vec3::zeros());
+            let want = pose(r * (t + 0.2));
+            if t > 0.0 {
+                assert!((got - want).norm() < 1e-12, "t {t}: {got} vs {want}");
+            }
+        }
+        // The same heading again (no newer ATTITUDE): the last yaw rate goes on.
+        let got = p.predict(0.18, &pose(r * 0.176), 0.176, 0.2, &Vec3::zeros());
+        assert!((got - pose(r * 0.38)).norm() < 1e-12, "{got}");
     }
 
     #[test]
