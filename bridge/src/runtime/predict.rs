@@ -119,11 +119,12 @@ impl Predictor {
         if delay_s <= 0.0 || h <= 0.0 {
             return *eta;
         }
-        // Body velocity at the middle of the last interval, then moved on to t_s.
+        // Body velocity (u, v) at the middle of the last interval, then moved on to t_s; the
+        // yaw rate is set below, from the headings' own instants.
         let psi_mid = 0.5 * (prev.eta.z + eta.z);
         let (s, c) = psi_mid.sin_cos();
         let d = (eta - prev.eta) / h;
-        let nu_mid = Vec3::new(c * d.x + s * d.y, -s * d.x + c * d.y, d.z);
+        let nu_mid = Vec3::new(c * d.x + s * d.y, -s * d.x + c * d.y, 0.0);
         let mbar_inv = self.mbar_inv;
         let accel = |tau: Vec3| mbar_inv * (tau + f_hat);
         let mut nu = nu_mid + accel(self.acting(t_s - 0.5 * h, delay_s)) * (0.5 * h);
