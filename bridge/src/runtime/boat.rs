@@ -20,7 +20,7 @@ use mavlink::dialects::ardupilotmega::{
 use tokio::sync::{mpsc, watch};
 use tracing::{debug, info, warn, Instrument};
 
-use super::bridge::BRIDGE_COMPID;
+use super::bridge::{OwnRx, BRIDGE_COMPID};
 use super::geo::{Origin, Unwrap};
 use super::latency::{frame_msgid, is_setpoint, Latency, PoseMark};
 use super::output::{self, Profile, RcCal, RcChannel};
@@ -384,7 +384,7 @@ struct Boat {
 pub fn run_boat(
     settings: BoatSettings,
     ctx: BoatContext,
-    link: (LinkId, Option<DirectOut>),
+    link: (LinkId, Option<DirectOut>, Option<OwnRx>),
     from_boat: mpsc::Receiver<Frame>,
     cmds: mpsc::Receiver<BoatCmd>,
     out: mpsc::Sender<Outgoing>,
@@ -399,7 +399,7 @@ pub fn run_boat(
 async fn boat_loop(
     settings: BoatSettings,
     ctx: BoatContext,
-    (link, direct): (LinkId, Option<DirectOut>),
+    (link, direct, own_rx): (LinkId, Option<DirectOut>, Option<OwnRx>),
     mut from_boat: mpsc::Receiver<Frame>,
     mut cmds: mpsc::Receiver<BoatCmd>,
     out: mpsc::Sender<Outgoing>,
@@ -454,11 +454,25 @@ async fn boat_loop(
     // Wall tick: failsafe checks and retries, well inside the 1 s reaction budget.
     let mut tick = tokio::time::interval(tick_period(b.ctx.lockstep, b.ctx.position_timeout));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut own_frames = Vec::new();
     loop {
         tokio::select! {
             frame = from_boat.recv() => match frame {
                 Some(f) => b.on_frame(&f).await,
                 None => break,
+            },
+            r = own_readable(own_rx.as_ref()), if own_rx.is_some() => {
+                let own = own_rx.as_ref().expect("branch enabled only with a socket");
+                if let Err(e) = r {
+                    debug!("readable: {e}");
+                    continue;
+                }
+                if !own.drain(&mut own_frames).await {
+                    break;
+                }
+                for f in own_frames.drain(..) {
+                    b.on_frame(&f).await;
+                }
             },
             cmd = cmds.recv() => match cmd {
                 Some(BoatCmd::Shutdown(done)) => {
@@ -479,6 +493,14 @@ async fn boat_loop(
             _ = tick.tick() => b.on_tick().await,
             _ = b.ctx.published.clone().notified_owned(), if b.pending.is_some() => b.try_control().await,
         }
+    }
+}
+
+/// The boat's own socket becoming readable; never, without one (the branch is disabled then).
+async fn own_readable(own: Option<&OwnRx>) -> std::io::Result<()> {
+    match own {
+        Some(o) => o.readable().await,
+        None => std::future::pending().await,
     }
 }
 

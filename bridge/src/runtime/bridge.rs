@@ -167,12 +167,15 @@ async fn run_link(
     to_router: mpsc::Sender<Received>,
     mut outbound: mpsc::Receiver<Arc<Vec<u8>>>,
     (pose_rx, latency): (Arc<PoseMark>, Arc<Latency>),
-    boats: Vec<(u8, mpsc::Sender<Frame>)>,
+    boats: Option<Vec<(u8, mpsc::Sender<Frame>)>>,
 ) {
     let mut peers: HashMap<SocketAddr, Instant> = HashMap::new();
+    // `None`: the link's one boat task reads the socket itself (`OwnRx`); this task only sends.
+    let read = boats.is_some();
+    let boats = boats.unwrap_or_default();
     loop {
         tokio::select! {
-            r = sock.readable() => {
+            r = sock.readable(), if read => {
                 if let Err(e) = r {
                     debug!(link = id, "readable: {e}");
                     continue;
@@ -258,6 +261,61 @@ fn recv_parsed(sock: &UdpSocket, id: LinkId) -> Option<(SocketAddr, Vec<Frame>)>
             }
         }
     })
+}
+
+/// A boat task reading its own link's socket: a udpout link that carries one boat, when the
+/// router adds nothing to its frames (no ground station, `.tlog` or key). A pose datagram then
+/// wakes one task, the boat's, instead of the link's and then the boat's over a channel (two
+/// wake-ups per pose, often on the other runtime thread). docs/performance.md, "At scale".
+#[derive(Debug)]
+pub struct OwnRx {
+    sock: Arc<UdpSocket>,
+    link: LinkId,
+    sysid: u8,
+    to_router: mpsc::Sender<Received>,
+    pose: Arc<PoseMark>,
+}
+
+impl OwnRx {
+    /// Readiness of the socket (cancel-safe).
+    pub(super) async fn readable(&self) -> std::io::Result<()> {
+        self.sock.readable().await
+    }
+
+    /// The datagrams queued (at most 64, as a link task reads), parsed: the boat's frames into
+    /// `frames`, in order, any other system's to the router (which drops what it has no route
+    /// for). `false` once the router is gone.
+    pub(super) async fn drain(&self, frames: &mut Vec<Frame>) -> bool {
+        for _ in 0..64 {
+            let Some((_, got)) = recv_parsed(&self.sock, self.link) else {
+                break;
+            };
+            if got.iter().any(|f| is_pose(f.msgid)) {
+                self.pose.mark(Instant::now());
+            }
+            let mut rest = Vec::new();
+            for f in got {
+                if f.sysid == self.sysid {
+                    frames.push(f);
+                } else {
+                    rest.push(f);
+                }
+            }
+            if !rest.is_empty()
+                && self
+                    .to_router
+                    .send(Received {
+                        link: self.link,
+                        frames: rest,
+                    })
+                    .await
+                    .is_err()
+            {
+                return false;
+            }
+        }
+        true
+    }
 }
 
 /// Stream-rate requests (the bridge sets GLOBAL_POSITION_INT 33, LOCAL_POSITION_NED 32 and
@@ -498,6 +556,7 @@ pub async fn start(
             .map(|b| (b.sysid, boat_frame_txs[b.index].clone()))
             .collect()
     };
+    let mut own_rx: Vec<Option<OwnRx>> = (0..endpoints.len()).map(|_| None).collect();
     let mut link_tasks = Vec::new();
     for (id, io) in sockets.into_iter().enumerate() {
         let (tx, rx) = mpsc::channel(4096);
@@ -523,6 +582,18 @@ pub async fn start(
                         latency: Arc::clone(&latency),
                     });
                 }
+                let mut boats = Some(link_boats(id));
+                // One boat on a udpout link that delivers straight: the boat reads the socket.
+                if let (Some(_), Some([(sysid, _)])) = (&direct[id], boats.as_deref()) {
+                    own_rx[id] = Some(OwnRx {
+                        sock: Arc::clone(&sock),
+                        link: id,
+                        sysid: *sysid,
+                        to_router: to_router.clone(),
+                        pose: Arc::clone(&pose),
+                    });
+                    boats = None;
+                }
                 tokio::spawn(run_link(
                     id,
                     sock,
@@ -530,7 +601,7 @@ pub async fn start(
                     to_router,
                     rx,
                     (pose, Arc::clone(&latency)),
-                    link_boats(id),
+                    boats,
                 ))
             }
             LinkIo::Tcp(addr) => tokio::spawn(run_tcp_link(id, addr, to_router, rx)),
@@ -540,6 +611,10 @@ pub async fn start(
         }));
     }
     drop(rx_tx);
+    let own = own_rx.iter().filter(|o| o.is_some()).count();
+    if own > 0 {
+        info!(boats = own, "boats read their own link sockets");
+    }
 
     let tlog = match &settings.tlog {
         Some(p) => Some(Tlog::create(p).map_err(|e| BridgeError::Log(e.to_string()))?),
@@ -594,7 +669,11 @@ pub async fn start(
         boat_tasks.push(AbortOnDrop(tokio::spawn(run_boat(
             b.clone(),
             ctx.clone(),
-            (boat_link[b.index], direct[boat_link[b.index]].clone()),
+            (
+                boat_link[b.index],
+                direct[boat_link[b.index]].clone(),
+                own_rx[boat_link[b.index]].take(),
+            ),
             frx,
             crx,
             out_tx.clone(),

@@ -60,6 +60,13 @@ pub struct RunArgs {
     /// Runtime worker threads (default: one per core); 1 runs every task on one thread.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Before a runtime thread goes to sleep for want of work, it waits this many
+    /// microseconds, so that the datagrams arriving meanwhile are taken in one wake-up
+    /// (coalescing, as a network card does with its interrupts). Adds at most this much to
+    /// a setpoint's latency; saves CPU at scale, mostly at real-time priority
+    /// (docs/performance.md, "Coalescing wake-ups"). 0: off.
+    #[arg(long, value_name = "US", default_value_t = 0)]
+    pub coalesce_us: u64,
     /// More log output (-v info per event, -vv debug); RUST_LOG overrides.
     #[arg(short, long, action = clap::ArgAction::Count)]
     pub verbose: u8,
@@ -333,19 +340,20 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     }
     // One thread: every task hop (link -> router -> boat -> router -> link) stays on one core
     // without cross-thread wake-ups (docs/performance.md, "At scale").
-    let rt = match args.threads {
-        Some(1) => tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build(),
-        Some(n) => tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(n.max(1))
-            .enable_all()
-            .build(),
-        None => tokio::runtime::Builder::new_multi_thread()
-            .enable_all()
-            .build(),
+    let mut builder = match args.threads {
+        Some(1) => tokio::runtime::Builder::new_current_thread(),
+        Some(n) => {
+            let mut b = tokio::runtime::Builder::new_multi_thread();
+            b.worker_threads(n.max(1));
+            b
+        }
+        None => tokio::runtime::Builder::new_multi_thread(),
+    };
+    if args.coalesce_us > 0 {
+        let wait = std::time::Duration::from_micros(args.coalesce_us);
+        builder.on_thread_park(move || std::thread::sleep(wait));
     }
-    .context("tokio runtime")?;
+    let rt = builder.enable_all().build().context("tokio runtime")?;
     rt.block_on(async move {
         let mut bridge = super::bridge::start(settings, None).await?;
         #[cfg(unix)]
