@@ -64,13 +64,18 @@ pub struct RunArgs {
     /// microseconds, so that the datagrams arriving meanwhile are taken in one wake-up
     /// (coalescing, as a network card does with its interrupts). Adds at most this much to
     /// a setpoint's latency; saves CPU at scale, mostly at real-time priority
-    /// (docs/performance.md, "Coalescing wake-ups"). 0: off.
-    #[arg(long, value_name = "US", default_value_t = 0)]
+    /// (docs/performance.md, "Coalescing wake-ups"). 0: off; at most 10000 (10 ms, half a
+    /// 50 Hz telemetry period).
+    #[arg(long, value_name = "US", default_value_t = 0,
+          value_parser = clap::value_parser!(u64).range(0..=MAX_COALESCE_US))]
     pub coalesce_us: u64,
     /// More log output (-v info per event, -vv debug); RUST_LOG overrides.
     #[arg(short, long, action = clap::ArgAction::Count)]
     pub verbose: u8,
 }
+
+/// Longest `--coalesce-us`: half the period of 50 Hz telemetry, the default rate.
+const MAX_COALESCE_US: u64 = 10_000;
 
 /// Arguments of `flotilla demo`.
 #[derive(Debug, Clone, clap::Args)]
@@ -407,6 +412,28 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
 mod tests {
     use super::*;
     use crate::runtime::wire::Endpoint;
+
+    /// `--coalesce-us` takes 0 to 10000 microseconds and names its limit otherwise.
+    #[test]
+    fn coalesce_us_is_bounded() {
+        use clap::Parser;
+        #[derive(Debug, clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            run: RunArgs,
+        }
+        let parse =
+            |v: &str| Cli::try_parse_from(["flotilla", "--config", "c.toml", "--coalesce-us", v]);
+        assert_eq!(parse("0").expect("0 is off").run.coalesce_us, 0);
+        assert_eq!(parse("150").expect("150 us").run.coalesce_us, 150);
+        assert_eq!(parse("10000").expect("the limit").run.coalesce_us, 10_000);
+        for bad in ["10001", "fast"] {
+            let e = parse(bad).expect_err(bad).to_string();
+            assert!(e.contains("--coalesce-us"), "{bad}: {e}");
+        }
+        let e = parse("10001").expect_err("past the limit").to_string();
+        assert!(e.contains("0..=10000"), "{e}");
+    }
 
     /// tcp and serial endpoints, for boats and ground stations, reach the run settings.
     #[test]
