@@ -210,6 +210,9 @@ pub struct Vessel {
     params: VesselParams,
     mass_inv: Matrix3<f64>,
     state: VesselState,
+    /// `(sin, cos)` of `state.eta.z`, worked out once whenever the heading changes (the next
+    /// step and the lumped force both start from it).
+    heading_sc: (f64, f64),
     /// Earth-frame disturbance force b (N, N, N m).
     disturbance_n: Vector3<f64>,
     /// Last applied (saturated) force.
@@ -238,6 +241,7 @@ impl Vessel {
             params,
             mass_inv,
             state,
+            heading_sc: state.eta.z.sin_cos(),
             disturbance_n: Vector3::zeros(),
             tau_applied: Vector3::zeros(),
             rng: ChaCha8Rng::seed_from_u64(params.disturbance.seed),
@@ -281,6 +285,7 @@ impl Vessel {
     /// Move the vessel (a reset or a teleport); velocity and disturbance kept.
     pub fn set_state(&mut self, state: VesselState) {
         self.state = state;
+        self.heading_sc = state.eta.z.sin_cos();
     }
 
     /// The lumped function `f` of the controller's model `Mbar nu_dot = tau - f`, for the true
@@ -293,17 +298,19 @@ impl Vessel {
 
     /// The lumped function for a nominal inertia `mbar`: `f = tau - Mbar nu_dot` evaluated with
     /// the true dynamics at the current state and the last applied force.
+    /// `nu_dot` is the first stage of [`Vessel::step`] with the last applied force: the same
+    /// sums as `M^-1 (tau + R^T b - C(nu) nu - D(nu) nu)` with full matrices (the skipped
+    /// structural zeros only add exact zeros), from the heading's cached `(sin, cos)`.
     pub fn lumped_force_for(&self, mbar: &Matrix3<f64>) -> Vector3<f64> {
-        let nu_dot = self.nu_dot(&self.state, &self.tau_applied);
-        self.tau_applied - mbar * nu_dot
-    }
-
-    fn nu_dot(&self, s: &VesselState, tau: &Vector3<f64>) -> Vector3<f64> {
-        let p = &self.params;
-        let rhs = tau + rotation(s.eta.z).transpose() * self.disturbance_n
-            - p.coriolis_force(&s.nu)
-            - p.damping_matrix(&s.nu) * s.nu;
-        self.mass_inv * rhs
+        let s = &self.state;
+        let tau = [self.tau_applied.x, self.tau_applied.y, self.tau_applied.z];
+        let b = [
+            self.disturbance_n.x,
+            self.disturbance_n.y,
+            self.disturbance_n.z,
+        ];
+        let (_, nu_dot) = self.stage(&[s.nu.x, s.nu.y, s.nu.z], self.heading_sc, &tau, Some(&b));
+        self.tau_applied - mbar * Vector3::from(nu_dot)
     }
 
     /// `(eta_dot, nu_dot)` of one RK4 stage: `R nu` and
@@ -371,9 +378,9 @@ impl Vessel {
         let add = |a: &[f64; 3], k: &[f64; 3], h: f64| {
             [a[0] + k[0] * h, a[1] + k[1] * h, a[2] + k[2] * h]
         };
-        // One sin_cos per step: a stage's heading is psi0 + h r (eta_dot's last entry is r),
+        // One sin_cos per step (of the new heading, at the end): a stage's heading is psi0 + h r (eta_dot's last entry is r),
         // whose sine and cosine follow from psi0's by the angle-addition formulas.
-        let sc0 = eta0[2].sin_cos();
+        let sc0 = self.heading_sc;
         let (e1, n1) = self.stage(&nu0, sc0, &tau, b);
         let (e2, n2) = self.stage(
             &add(&nu0, &n1, half),
@@ -401,6 +408,7 @@ impl Vessel {
             eta: comb(&eta0, &e1, &e2, &e3, &e4),
             nu: comb(&nu0, &n1, &n2, &n3, &n4),
         };
+        self.heading_sc = self.state.eta.z.sin_cos();
         self.advance_disturbance(dt_s);
         self.tau_applied = tau_v;
         self.time_s += dt_s;
@@ -537,6 +545,28 @@ mod tests {
         let a = v.lumped_force();
         let b = v.lumped_force_for(&p.mass_matrix());
         assert!((a - b).norm() < 1e-9, "{a} vs {b}");
+    }
+
+    /// The heading's `(sin, cos)` is cached: after `set_state` (a teleport to another heading)
+    /// the lumped force and the next step are those of a vessel started there.
+    #[test]
+    fn set_state_renews_the_cached_heading() {
+        let p = VesselParams::default();
+        let at = VesselState {
+            eta: Vector3::new(1.0, -2.0, 2.5),
+            nu: Vector3::new(0.2, -0.1, 0.3),
+        };
+        let mut moved = Vessel::new(p, VesselState::default());
+        moved.set_state(at);
+        let mut fresh = Vessel::new(p, at);
+        let m = p.mass_matrix();
+        assert_eq!(moved.lumped_force_for(&m), fresh.lumped_force_for(&m));
+        let tau = Vector3::new(1.0, 0.5, 0.2);
+        assert_eq!(moved.step(&tau, 1e-3), fresh.step(&tau, 1e-3));
+        assert_eq!(moved.state(), fresh.state());
+        assert_eq!(moved.lumped_force_for(&m), fresh.lumped_force_for(&m));
+        let r = moved.state().eta.z.sin_cos();
+        assert_eq!(moved.heading_sc, r);
     }
 
     /// The step as first written (matrices, two `rotation` calls per stage), kept to check

@@ -25,11 +25,11 @@
 //! Nothing here allocates after [`Controller::new`].
 
 use super::graph::BoatLinks;
-use super::math::{advance_pose, pose_diff, saturate, wrap_angle, Rot};
+use super::math::{advance_pose, pose_diff, saturate, wrap_angle, Rot, SparseMat3};
 use super::params::{ControllerParams, Law, MAX_NODES};
 use super::rbf::{HVec, PoseHistory, RbfLayer};
 use super::reference::Reference;
-use super::{Mat3, Vec3};
+use super::Vec3;
 use nalgebra::SMatrix;
 
 /// Network weights W_hat: one column per axis (surge, sway, yaw), one row per node.
@@ -271,7 +271,9 @@ pub struct Controller {
     params: ControllerParams,
     links: BoatLinks,
     mu: Vec3,
-    mbar_inv: Mat3,
+    mbar_inv: SparseMat3,
+    /// `params.mbar` (for Eq. 51 and NADSC's Eq. 70).
+    mbar: SparseMat3,
     /// r = 1 / iota (SOLTD, NADSC filter).
     r: f64,
     /// The linear parts' RK4 maps for the last sub-step length (remade when it changes).
@@ -291,6 +293,9 @@ pub struct Controller {
     tau_c_prev: Vec3,
     /// h(zeta) at the last measurement time (used on the first sub-step).
     h_prev: HVec,
+    /// `W^T h_prev` for the current states: the first sub-step's `c0` (the last step's `f_hat`
+    /// on the normal path, so it is not worked out twice).
+    wh_prev: Vec3,
     /// The measured heading made continuous (the RBF input must not jump at +-pi).
     psi_cont: f64,
     /// The inputs of the last call (the start of the next interval), for interpolation.
@@ -363,7 +368,8 @@ impl Controller {
             params,
             links,
             mu,
-            mbar_inv,
+            mbar_inv: SparseMat3::new(mbar_inv),
+            mbar: SparseMat3::new(params.mbar),
             r,
             maps: LinMaps::new(params.internal_step_s, params.law, r, &params.gains.l1),
             layer,
@@ -381,6 +387,7 @@ impl Controller {
             tau_applied: Vec3::zeros(),
             tau_c_prev: Vec3::zeros(),
             h_prev,
+            wh_prev: Vec3::zeros(),
             psi_cont: eta0.z,
             prev: None,
             prev_neigh: vec![(Vec3::zeros(), Vec3::zeros()); n_neigh],
@@ -428,10 +435,11 @@ impl Controller {
                 rule: ">= 0 and <= 10 s",
             });
         }
-        if !(finite(&reference.eta_d)
-            && finite(&reference.eta_d_dot)
-            && finite(&reference.eta_d_ddot))
-        {
+        if !all_finite([
+            &reference.eta_d,
+            &reference.eta_d_dot,
+            &reference.eta_d_ddot,
+        ]) {
             return Err(ControlError::NonFinite { what: "reference" });
         }
         if neighbours.len() != self.links.neighbours.len() {
@@ -442,7 +450,7 @@ impl Controller {
         }
         let mut d_i = 0.0;
         for n in neighbours {
-            if !(finite(&n.eta) && finite(&n.nu_hat) && finite(&n.mu) && n.weight.is_finite()) {
+            if !(all_finite([&n.eta, &n.nu_hat, &n.mu]) && n.weight.is_finite()) {
                 return Err(ControlError::NonFinite { what: "neighbour" });
             }
             if n.weight < 0.0 {
@@ -490,9 +498,10 @@ impl Controller {
         let mut blf_ratio: f64 = 0.0;
         let mut broken = None;
         for l in 0..3 {
-            let ratio = z1[l].abs() / k_b[l];
-            blf_ratio = blf_ratio.max(ratio);
-            if ratio >= 1.0 && broken.is_none() {
+            blf_ratio = blf_ratio.max(z1[l].abs() / k_b[l]);
+            // The set's own test, as `kinematic` makes it (a ratio can round up to 1 just
+            // inside): no step waits for the divisions.
+            if z1[l].abs() >= k_b[l] && broken.is_none() {
                 broken = Some(l);
             }
         }
@@ -530,6 +539,7 @@ impl Controller {
             st.beta = saved.beta;
             let (d1, d2) = self.history.delayed();
             self.h_prev = self.layer.eval(&eta, d1, d2, &self.tau_applied);
+            self.wh_prev = self.states[self.cur].w.tr_mul(&self.h_prev);
             self.tau_applied = Vec3::zeros();
             self.tau_c_prev = Vec3::zeros();
             return Err(ControlError::BarrierBroken {
@@ -566,12 +576,13 @@ impl Controller {
                 } else {
                     Vec3::zeros()
                 };
-                -g.k2.component_mul(&z2) + f_hat + self.params.mbar * nu_r_dot
+                -g.k2.component_mul(&z2) + f_hat + self.mbar.mul(&nu_r_dot)
             }
         };
         if !finite(&tau_c) {
             // The states are finite (checked above) and time has advanced: keep them, and
             // assume the caller applies its safe action (nothing).
+            self.wh_prev = self.st().w.tr_mul(&self.h_prev);
             self.tau_applied = Vec3::zeros();
             self.tau_c_prev = Vec3::zeros();
             return Err(ControlError::NonFinite { what: "tau_c" });
@@ -582,6 +593,7 @@ impl Controller {
             tau_c
         };
         self.h_prev = h;
+        self.wh_prev = f_hat;
         self.tau_applied = tau;
         self.tau_c_prev = tau_c;
         Ok(ControlOutput {
@@ -603,9 +615,7 @@ impl Controller {
         let g = &self.params.gains;
         let s = self.st();
         let z2 = s.nu_hat - s.nu_r - s.beta;
-        -g.k2.component_mul(&z2)
-            + f_hat
-            + self.params.mbar * (s.nu_rd - g.l1.component_mul(&s.beta))
+        -g.k2.component_mul(&z2) + f_hat + self.mbar.mul(&(s.nu_rd - g.l1.component_mul(&s.beta)))
     }
 
     /// Eq. 45 (z1, heading differences wrapped) and Eq. 47 (alpha, with
@@ -665,7 +675,7 @@ impl Controller {
             self.maps = LinMaps::new(hs, self.params.law, self.r, &self.params.gains.l1);
         }
         let tau = self.tau_applied;
-        let minv_tau = self.mbar_inv * tau;
+        let minv_tau = self.mbar_inv.mul(&tau);
         let start = self.prev.unwrap_or(Sample {
             eta: *end.eta,
             eta_d: *end.eta_d,
@@ -676,7 +686,7 @@ impl Controller {
         // continuous against `start.eta`).
         let pose_at = |s: f64| start.eta + (end.eta - start.eta) * s;
         let mut h = self.h_prev;
-        let mut minv_ads = self.mbar_inv * (tau - self.tau_c_prev);
+        let mut minv_ads = self.mbar_inv.mul(&(tau - self.tau_c_prev));
         for k in 0..n_sub {
             // The first sub-step starts from the current states, the others from the buffer
             // being integrated (`self.cur`, already flipped by the caller).
@@ -689,7 +699,7 @@ impl Controller {
                 }
                 if self.params.law == Law::Proposed {
                     let f_hat = self.st().w.tr_mul(&h);
-                    minv_ads = self.mbar_inv * (tau - self.proposed_tau_c(&f_hat));
+                    minv_ads = self.mbar_inv.mul(&(tau - self.proposed_tau_c(&f_hat)));
                 }
             }
             let (eta_e, rot_e, alpha_e);
@@ -743,7 +753,13 @@ impl Controller {
                 alpha: &alpha_e,
                 h: &h,
             };
-            self.rk4(&held, hs, from);
+            let c0 = if k == 0 {
+                debug_assert_eq!(self.wh_prev, self.states[from].w.tr_mul(&h));
+                self.wh_prev
+            } else {
+                self.states[from].w.tr_mul(&h)
+            };
+            self.rk4(&held, &c0, hs, from);
             self.time_s += hs;
             self.advance_history(&eta_e);
         }
@@ -772,10 +788,9 @@ impl Controller {
     /// `W(t) = a(t) W0 + h q(t)^T` with `a_dot = -k_w a`, `q_dot = gamma p - k_w q` (a(0) = 1,
     /// q(0) = 0) and `W^T h = a W0^T h + |h|^2 q`: RK4 on (a, q) is RK4 on W exactly, at the cost
     /// of four scalars instead of 9 x 3 per stage.
-    fn rk4(&mut self, held: &Held<'_>, hs: f64, from: usize) {
+    fn rk4(&mut self, held: &Held<'_>, c0: &Vec3, hs: f64, from: usize) {
         let to = self.cur;
         let st = &self.states[from];
-        let c0 = st.w.tr_mul(held.h);
         let hh = held.h.norm_squared();
         let s0 = Stage {
             eta_hat: st.eta_hat,
@@ -786,13 +801,13 @@ impl Controller {
         let (nu_r0, nu_rd0, beta0) = (st.nu_r, st.nu_rd, st.beta);
         // Stages written in place (no moves).
         let (mut k1, mut k2, mut k3, mut k4, mut x) = (s0, s0, s0, s0, s0);
-        self.deriv(&s0, held, &c0, hh, &mut k1);
+        self.deriv(&s0, held, c0, hh, &mut k1);
         x.set_axpy(&s0, &k1, hs / 2.0);
-        self.deriv(&x, held, &c0, hh, &mut k2);
+        self.deriv(&x, held, c0, hh, &mut k2);
         x.set_axpy(&s0, &k2, hs / 2.0);
-        self.deriv(&x, held, &c0, hh, &mut k3);
+        self.deriv(&x, held, c0, hh, &mut k3);
         x.set_axpy(&s0, &k3, hs);
-        self.deriv(&x, held, &c0, hh, &mut k4);
+        self.deriv(&x, held, c0, hh, &mut k4);
         let sixth = hs / 6.0;
         let comb = |x0: &Vec3, a: &Vec3, b: &Vec3, c: &Vec3, d: &Vec3| {
             x0 + (a + (b + c) * 2.0 + d) * sixth
@@ -856,7 +871,7 @@ impl Controller {
         let p = held.rot.apply_t(&eta_tilde);
         let f_hat = c0 * s.a + s.q * hh;
         out.eta_hat = held.rot.apply(&s.nu_hat) - g.k_o1.component_mul(&eta_tilde);
-        out.nu_hat = held.minv_tau - self.mbar_inv * (f_hat + g.k_o2.component_mul(&p));
+        out.nu_hat = held.minv_tau - self.mbar_inv.mul(&(f_hat + g.k_o2.component_mul(&p)));
         if self.params.network {
             out.q = p * g.gamma - s.q * g.k_w;
             out.a = -g.k_w * s.a;
@@ -891,7 +906,7 @@ impl Controller {
 
     /// Network estimate of the lumped force at the last step, W_hat^T h [N, N, N m].
     pub fn f_hat(&self) -> Vec3 {
-        self.st().w.tr_mul(&self.h_prev)
+        self.wh_prev
     }
 
     /// Offset mu [m, m, rad].
@@ -945,14 +960,24 @@ pub fn barrier_z3(z1: &Vec3, k_b: &Vec3) -> Vec3 {
 /// `dst = src a + h q^T` (`src` = `dst` if `None`).
 #[inline(always)]
 fn w_update(dst: &mut WMat, src: Option<&WMat>, h: &HVec, q: &Vec3, a: f64) {
-    for l in 0..3 {
-        let ql = q[l];
-        for j in 0..MAX_NODES {
-            let w0 = match src {
-                Some(s) => s[(j, l)],
-                None => dst[(j, l)],
-            };
-            dst[(j, l)] = w0 * a + h[j] * ql;
+    // Column by column over the column-major storage, so that the loops run over contiguous
+    // slices (no index checks, and the compiler pairs the lanes).
+    let h = h.as_slice();
+    let cols = dst.as_mut_slice().chunks_exact_mut(MAX_NODES).zip(q.iter());
+    match src {
+        Some(s) => {
+            for ((col, &ql), src_col) in cols.zip(s.as_slice().chunks_exact(MAX_NODES)) {
+                for ((d, &w0), &hj) in col.iter_mut().zip(src_col).zip(h) {
+                    *d = w0 * a + hj * ql;
+                }
+            }
+        }
+        None => {
+            for (col, &ql) in cols {
+                for (d, &hj) in col.iter_mut().zip(h) {
+                    *d = *d * a + hj * ql;
+                }
+            }
         }
     }
 }
@@ -973,14 +998,26 @@ fn ceil_at_least_one(x: f64) -> u64 {
     }
 }
 
-#[inline]
+#[inline(always)]
 fn finite(v: &Vec3) -> bool {
-    v.iter().all(|x| x.is_finite())
+    all_finite([v])
+}
+
+/// Every component finite: `x * 0` is 0 for a finite x and NaN otherwise (as in
+/// `State::is_finite`), so one comparison for all of them and no overflow from summing.
+#[inline(always)]
+fn all_finite<const N: usize>(vs: [&Vec3; N]) -> bool {
+    let mut acc = 0.0;
+    for v in vs {
+        acc += v.x * 0.0 + v.y * 0.0 + v.z * 0.0;
+    }
+    acc == 0.0
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::control::Mat3;
     use proptest::prelude::*;
 
     #[test]

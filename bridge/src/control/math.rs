@@ -54,6 +54,40 @@ impl Rot {
     }
 }
 
+/// A 3 x 3 matrix kept with whether surge stands apart (`m01 = m02 = m10 = m20 = 0`, as in
+/// every inertia of Eq. 2 and its inverse): then `M v` takes 5 products instead of 9. The
+/// skipped entries are exact zeros, so the result is the full product's but for the sign of an
+/// exact zero.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SparseMat3 {
+    m: Mat3,
+    surge_apart: bool,
+}
+
+impl SparseMat3 {
+    /// `m`, with its zeros found.
+    pub fn new(m: Mat3) -> Self {
+        let surge_apart =
+            m[(0, 1)] == 0.0 && m[(0, 2)] == 0.0 && m[(1, 0)] == 0.0 && m[(2, 0)] == 0.0;
+        Self { m, surge_apart }
+    }
+
+    /// `M v`.
+    #[inline(always)]
+    pub fn mul(&self, v: &Vec3) -> Vec3 {
+        let m = &self.m;
+        if self.surge_apart {
+            Vec3::new(
+                m[(0, 0)] * v.x,
+                m[(1, 1)] * v.y + m[(1, 2)] * v.z,
+                m[(2, 1)] * v.y + m[(2, 2)] * v.z,
+            )
+        } else {
+            m * v
+        }
+    }
+}
+
 /// Wrap an angle (rad) to (-pi, pi]. Non-finite input comes back unchanged (NaN stays NaN,
 /// so a caller's finiteness check still sees it).
 #[inline(always)]
@@ -151,6 +185,20 @@ mod tests {
             let v = Vec3::new(0.3 * f64::from(k), -1.7, 0.25);
             assert_eq!(r.apply(&v), m * v);
             assert_eq!(r.apply_t(&v), m.transpose() * v);
+        }
+    }
+
+    #[test]
+    fn sparse_product_equals_the_full_one() {
+        let block = Mat3::new(25.8, 0.0, 0.0, 0.0, 33.8, 1.0115, 0.0, 1.0115, 2.76);
+        let full = Mat3::new(25.8, 0.3, -0.1, 0.2, 33.8, 1.0115, -0.4, 1.0115, 2.76);
+        for m in [block, block.try_inverse().unwrap(), full] {
+            let sm = SparseMat3::new(m);
+            assert_eq!(sm.surge_apart, m[(0, 1)] == 0.0, "{m}");
+            for k in -10..10 {
+                let v = Vec3::new(0.3 * f64::from(k), -1.7 + f64::from(k), 0.25 * f64::from(k));
+                assert_eq!(sm.mul(&v), m * v);
+            }
         }
     }
 

@@ -32,6 +32,10 @@ pub struct RbfLayer {
     delta: f64,
     /// `exp(-24 delta^2 / d^2)`, the constant factor between consecutive node ratios.
     kappa: f64,
+    /// `12 delta^2 / d^2`, so that `kappa = exp(-2 b)`.
+    b: f64,
+    /// `kappa` is a normal number (no underflow), so `kappa / ratio` is a ratio too.
+    kappa_normal: bool,
 }
 
 impl RbfLayer {
@@ -54,6 +58,7 @@ impl RbfLayer {
         } else {
             0.0
         };
+        let kappa = (-24.0 * delta * delta * inv_width_sq).exp();
         Self {
             nodes,
             centres,
@@ -62,7 +67,9 @@ impl RbfLayer {
             inv_width_sq,
             normalised: params.normalised,
             delta,
-            kappa: (-24.0 * delta * delta * inv_width_sq).exp(),
+            kappa,
+            b: 12.0 * delta * delta * inv_width_sq,
+            kappa_normal: kappa.is_normal(),
         }
     }
 
@@ -95,7 +102,7 @@ impl RbfLayer {
         }
         // The exponent E_j is a convex parabola in j: start at its integer minimum j0 and walk
         // outwards with ratios h_(j+1) / h_j = exp(-(E_(j+1) - E_j)), which change by the
-        // constant factor exp(-24 delta^2 / d^2) per node: two exp calls instead of l, and no
+        // constant factor exp(-24 delta^2 / d^2) per node: one or two exp calls instead of l, and no
         // ratio above one (nothing overflows; far nodes underflow to 0 harmlessly).
         let w = self.inv_width_sq;
         let expo = |s: f64| (sum_sq - 2.0 * s * sum + 12.0 * s * s).max(0.0) * w;
@@ -108,18 +115,26 @@ impl RbfLayer {
         } else {
             (-expo(self.centres[j0])).exp()
         };
-        // upwards: D_j = E_(j+1) - E_j
-        let mut ratio =
-            (-((-2.0 * delta * sum + 12.0 * delta * (2.0 * self.centres[j0] + delta)) * w)).exp();
-        for j in j0 + 1..n {
-            h[j] = h[j - 1] * ratio;
-            ratio *= kappa;
+        // The first ratios each way are exp(-x - b) upwards and exp(x - b) downwards, with
+        // x = 24 delta (s_j0 - vertex) w and b = 12 delta^2 w: their product is kappa =
+        // exp(-2 b). With nodes on both sides j0 is the vertex's nearest node (|x| <= b, both
+        // ratios in [kappa, 1]), so one exp gives both; at an end only one side has nodes.
+        let x = (-2.0 * delta * sum + 24.0 * delta * self.centres[j0]) * w;
+        let b = self.b;
+        let up = (j0 + 1 < n).then(|| (-x - b).exp());
+        if let Some(mut ratio) = up {
+            // upwards: D_j = E_(j+1) - E_j
+            for j in j0 + 1..n {
+                h[j] = h[j - 1] * ratio;
+                ratio *= kappa;
+            }
         }
-        // downwards: E_(j-1) - E_j = -D_(j-1)
         if j0 > 0 {
-            let mut ratio =
-                ((-2.0 * delta * sum + 12.0 * delta * (2.0 * self.centres[j0 - 1] + delta)) * w)
-                    .exp();
+            // downwards: E_(j-1) - E_j = -D_(j-1)
+            let mut ratio = match up {
+                Some(u) if self.kappa_normal && u > 0.0 => kappa / u,
+                _ => (x - b).exp(),
+            };
             for j in (0..j0).rev() {
                 h[j] = h[j + 1] * ratio;
                 ratio *= kappa;
@@ -323,13 +338,17 @@ mod tests {
             b in proptest::array::uniform3(-30f64..30.0),
             t in proptest::array::uniform3(-5f64..5.0),
             normalised in proptest::bool::ANY,
+            nodes in 2usize..=MAX_NODES,
+            width in 0.5f64..4.0,
         ) {
-            let p = RbfParams { normalised, ..RbfParams::default() };
+            // Any node count and width: the one-exp path (nodes on both sides of the vertex)
+            // and the two ends (the vertex outside the centres) both against one exp per node.
+            let p = RbfParams { normalised, nodes, width, ..RbfParams::default() };
             let l = RbfLayer::new(&p, &Vec3::new(2.0, 2.0, 1.5));
             let (a, b, t) = (Vec3::from(a), Vec3::from(b), Vec3::from(t));
             let fast = l.eval(&a, &b, &a, &t);
             let slow = l.eval_reference(&a, &b, &a, &t);
-            for j in 0..9 {
+            for j in 0..MAX_NODES {
                 let tol = 1e-12 * slow[j].abs().max(1e-300) + 1e-300;
                 proptest::prop_assert!((fast[j] - slow[j]).abs() <= tol.max(1e-13 * slow.amax()),
                     "node {}: {} vs {}", j, fast[j], slow[j]);
@@ -381,7 +400,7 @@ mod tests {
     }
 
     proptest::proptest! {
-        /// The optimised layer (two sums, two `exp` calls and a recurrence) equals Eq. 9
+        /// The optimised layer (two sums, one or two `exp` calls and a recurrence) equals Eq. 9
         /// computed node by node to 1e-12 (relative) over the poses and forces a boat sees.
         #[test]
         fn optimised_layer_equals_the_straightforward_formula(

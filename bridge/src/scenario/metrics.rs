@@ -130,7 +130,7 @@ impl Rms {
 
 /// One boat's figures over a run of consecutive instants. Two runs, one after the other,
 /// merge into the figures of both ([`BoatAcc::merge`]): a pipeline stage accumulates its own
-/// boats over a block of steps and the last stage merges the blocks in order.
+/// boats over a block of steps and the first stage merges the blocks in order.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BoatAcc {
     samples: usize,
@@ -195,7 +195,9 @@ impl BoatAcc {
             None => self.tau_cmd_missing = true,
         }
         let e = s.eta - eta_d - offset;
-        let err = e.x.hypot(e.y);
+        // sqrt(x^2 + y^2), not hypot: errors of metres square far inside f64's range, and
+        // libm's hypot (guarding against overflow) costs ten times as much per sample.
+        let err = (e.x * e.x + e.y * e.y).sqrt();
         if err >= SETTLE_BAND_M || !err.is_finite() {
             self.settled_since = None;
             self.settled_throughout = false;
@@ -305,13 +307,19 @@ impl MetricsAccumulator {
     pub fn push_swarm(&mut self, time_s: f64, etas: impl Iterator<Item = Vec3> + Clone) {
         self.samples += 1;
         self.last_t = time_s;
+        // The smallest squared distance, then one square root: sqrt is monotonic and correctly
+        // rounded, so this is the smallest of the distances bit for bit.
         let mut rest = etas.clone();
+        let mut min_sq: Option<f64> = None;
         for a in etas {
             rest.next();
             for b in rest.clone() {
-                let d = (a.xy() - b.xy()).norm();
-                self.min_sep = Some(self.min_sep.map_or(d, |m| m.min(d)));
+                let d_sq = (a.xy() - b.xy()).norm_squared();
+                min_sq = Some(min_sq.map_or(d_sq, |m| m.min(d_sq)));
             }
+        }
+        if let Some(d) = min_sq.map(f64::sqrt) {
+            self.min_sep = Some(self.min_sep.map_or(d, |m| m.min(d)));
         }
     }
 

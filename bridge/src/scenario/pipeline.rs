@@ -6,10 +6,12 @@
 //! 1 -> 2 -> ... -> 6 and 1 -> 6, or the scale lattice), the stages run one behind the other on
 //! their own threads: stage 0 steps its boats over a block of steps and hands the block on;
 //! stage 1 steps its boats over the same block, reading stage 0's poses and estimates from it.
-//! Each stage sums up its own boats' figures over the block ([`BoatAcc`]); the last stage
-//! merges them, computes what needs every boat at once (the separation) and writes the log. No
-//! stage waits for a later one, so the threads meet once per block (32 steps for the paper),
-//! not at every step. Each boat's controller, plant and figures go through the same operations
+//! Each stage sums up its own boats' figures over the block ([`BoatAcc`]). The last stage
+//! hands each block back to the first, which, before it fills the block again, merges the
+//! figures, computes what needs every boat at once (the separation) and writes the log: the
+//! first stage is the one that waits (in the paper's graph the last stage's boats hear four
+//! boats, the first's two), so it takes that work. No stage waits for a later one, so the threads meet once per block (32
+//! steps for the paper), not at every step. Each boat's controller, plant and figures go through the same operations
 //! on the same inputs in the same order whatever the stages, so the results are bit-for-bit
 //! the same for any number of them (tested), one included.
 //!
@@ -111,6 +113,8 @@ struct Block {
     figures: Vec<BoatAcc>,
     /// The first failure so far: its step and the lowest failing boat at that step.
     stop: Option<(usize, SwarmError)>,
+    /// Every stage has stepped the block and the sink has not been fed it yet.
+    stepped: bool,
 }
 
 /// A stage: some boats, their controllers and plants.
@@ -194,7 +198,7 @@ pub(super) fn measured(v: &Vessel) -> Vec3 {
     Vec3::new(e.x, e.y, wrap_pi(e.z))
 }
 
-/// The last stage's outputs: metrics, log, progress.
+/// The run's outputs, fed by the first stage: metrics, log, progress.
 pub(super) struct Sink<'a> {
     pub acc: &'a mut MetricsAccumulator,
     pub trajectory: &'a mut Trajectory,
@@ -281,6 +285,7 @@ pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ende
                 samples: vec![BoatSample::default(); b * n],
                 figures: vec![BoatAcc::new(); n],
                 stop: None,
+                stepped: false,
             })
         })
         .collect();
@@ -305,26 +310,43 @@ pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ende
         n,
     };
     let stages_used = built.len();
-    let mut last = built.pop().expect("at least one stage");
-    let last_index = stages_used - 1;
     let ended = std::thread::scope(|scope| {
-        for (s, mut stage) in built.into_iter().enumerate() {
+        let mut built = built.into_iter();
+        let mut first = built.next().expect("at least one stage");
+        for (s, mut stage) in built.enumerate().map(|(s, st)| (s + 1, st)) {
             let input = rxs[s].take().expect("one receiver per stage");
-            let output = txs[s + 1].clone().expect("one sender per stage");
+            let output = if s + 1 == stages_used {
+                txs[0].take().expect("the return channel")
+            } else {
+                txs[s + 1].clone().expect("one sender per stage")
+            };
+            let role = Role {
+                first: false,
+                last: s + 1 == stages_used,
+            };
             let env = &env;
             std::thread::Builder::new()
                 .name(format!("stage{s}"))
                 .spawn_scoped(scope, move || {
-                    env.stage_loop(&mut stage, s == 0, &input, &output, None);
+                    env.stage_loop(&mut stage, role, &input, &output, None);
                 })
                 .expect("spawning a stage thread");
         }
-        let input = rxs[last_index].take().expect("one receiver per stage");
-        let output = txs[0].take().expect("the return channel");
+        let input = rxs[0].take().expect("one receiver per stage");
+        // One stage: it hands blocks back to itself.
+        let output = if stages_used == 1 {
+            txs[0].take().expect("the return channel")
+        } else {
+            txs[1].clone().expect("one sender per stage")
+        };
         // The other stages' own ends go now, so every stage sees its neighbours leave.
         txs.clear();
+        let role = Role {
+            first: true,
+            last: stages_used == 1,
+        };
         let mut sink = sink;
-        let end = env.stage_loop(&mut last, last_index == 0, &input, &output, Some(&mut sink));
+        let end = env.stage_loop(&mut first, role, &input, &output, Some(&mut sink));
         drop(input);
         drop(output);
         end
@@ -343,6 +365,14 @@ struct Env<'a> {
     dt_s: f64,
     block_steps: usize,
     n: usize,
+}
+
+/// Where a stage stands in the pipeline: the first fills blocks and feeds the sink with the
+/// blocks the last hands back; one stage is both.
+#[derive(Debug, Clone, Copy)]
+struct Role {
+    first: bool,
+    last: bool,
 }
 
 impl Env<'_> {
@@ -369,19 +399,55 @@ impl Env<'_> {
         }
     }
 
+    /// Feed a block that every stage has stepped to the sink: per step what needs every boat
+    /// at once (the separation, from the poses) and the log rows, up to the failed step if the
+    /// block has one; then the block's per-boat figures. True if the run ends with this block.
+    fn feed(&self, block: &Block, sink: &mut Sink<'_>, ended: &mut Ended) -> bool {
+        let n = self.n;
+        let fed_to = match &block.stop {
+            Some((ks, _)) => *ks,
+            None => block.first_k + block.len,
+        };
+        for k in block.first_k..fed_to {
+            let rows = (k - block.first_k) * n..(k - block.first_k + 1) * n;
+            let t_s = k as f64 * self.dt_s;
+            sink.acc
+                .push_swarm(t_s, block.heard[rows.clone()].iter().map(|h| h.eta));
+            if k.is_multiple_of(sink.log_every) {
+                let eta_d = self.leader.sample(t_s).eta_d;
+                sink.trajectory.push(t_s, eta_d, &block.samples[rows]);
+            }
+            if k.is_multiple_of(sink.bar_every) {
+                sink.bar.set_position(k as u64);
+            }
+            ended.k_done = k;
+        }
+        self.add_figures(block, sink.acc);
+        if let Some((k, e)) = &block.stop {
+            ended.stop_reason = Some(format!("t = {:.3} s: {e}", *k as f64 * self.dt_s));
+            return true;
+        }
+        block.first_k + block.len > self.steps
+    }
+
     /// Take blocks from `input`, step `stage` over them and pass them to `output`, until the
     /// block with the last step (or a failure) has passed or a neighbour stage has gone.
-    /// The first stage fills a block's steps; the one with a `sink` feeds it.
+    /// The first stage fills a block's steps and, given the `sink`, feeds it each block that
+    /// comes back from the last stage before it fills the block again (so the last stage,
+    /// which has the most links to hear, does none of that); it leaves once it has fed the
+    /// block that ends the run.
     fn stage_loop(
         &self,
         stage: &mut Stage,
-        first: bool,
+        role: Role,
         input: &Receiver<usize>,
         output: &SyncSender<usize>,
         mut sink: Option<&mut Sink<'_>>,
     ) -> Ended {
         let n = self.n;
         let mut next_k = 0;
+        // The first stage has filled the block that ends the run (or one that failed).
+        let mut filled_all = false;
         let mut ended = Ended {
             k_done: 0,
             stop_reason: None,
@@ -389,7 +455,19 @@ impl Env<'_> {
         while let Ok(id) = input.recv() {
             let mut guard = lock(&self.blocks[id]);
             let block = &mut *guard;
-            if first {
+            if role.first {
+                if block.stepped {
+                    block.stepped = false;
+                    if let Some(sink) = sink.as_deref_mut() {
+                        if self.feed(block, sink, &mut ended) {
+                            break;
+                        }
+                    }
+                }
+                if filled_all {
+                    // Only waiting for the blocks still on their way back.
+                    continue;
+                }
                 block.first_k = next_k;
                 block.len = self.block_steps.min(self.steps + 1 - next_k);
                 block.stop = None;
@@ -409,7 +487,7 @@ impl Env<'_> {
                     dt,
                     k == self.steps,
                     &mut block.heard[rows.clone()],
-                    &mut block.samples[rows.clone()],
+                    &mut block.samples[rows],
                 );
                 if let Err(e) = result {
                     let earlier = match &block.stop {
@@ -434,37 +512,29 @@ impl Env<'_> {
                 if block.stop.as_ref().is_some_and(|(ks, _)| *ks == k) {
                     break;
                 }
-                if let Some(sink) = sink.as_deref_mut() {
-                    // Per step only what needs every boat at once (the separation, from the
-                    // poses; the samples stay with the stage that wrote them, except on log
-                    // rows). The per-boat figures come block by block, below.
-                    sink.acc
-                        .push_swarm(t_s, block.heard[rows.clone()].iter().map(|h| h.eta));
-                    let samples = &block.samples[rows];
-                    if k.is_multiple_of(sink.log_every) {
-                        sink.trajectory.push(t_s, reference.eta_d, samples);
-                    }
-                    if k.is_multiple_of(sink.bar_every) {
-                        sink.bar.set_position(k as u64);
-                    }
-                    ended.k_done = k;
-                }
             }
             block.len = len;
-            if let Some(sink) = sink.as_deref_mut() {
-                self.add_figures(block, sink.acc);
-            }
             let done = block.first_k + len > self.steps || block.stop.is_some();
-            if done {
-                if let Some((k, e)) = &block.stop {
-                    ended.stop_reason = Some(format!("t = {:.3} s: {e}", *k as f64 * self.dt_s));
+            next_k = block.first_k + len;
+            if role.last {
+                block.stepped = true;
+            }
+            if role.first && role.last {
+                // One stage: the block is through every stage now.
+                block.stepped = false;
+                if let Some(sink) = sink.as_deref_mut() {
+                    if self.feed(block, sink, &mut ended) {
+                        break;
+                    }
                 }
             }
-            next_k = block.first_k + len;
             drop(guard);
-            // The first stage leaves once it has filled the last block, so the last stage's
-            // returns may find nobody: it goes on with the blocks it was handed.
-            if (output.send(id).is_err() && sink.is_none()) || done {
+            if role.first {
+                filled_all |= done;
+                // A later stage that has gone (it failed) has handed back all it will: the
+                // receiving end tells.
+                let _ = output.send(id);
+            } else if output.send(id).is_err() || done {
                 break;
             }
         }
