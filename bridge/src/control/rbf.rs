@@ -102,8 +102,8 @@ impl RbfLayer {
         }
         // The exponent E_j is a convex parabola in j: start at its integer minimum j0 and walk
         // outwards with ratios h_(j+1) / h_j = exp(-(E_(j+1) - E_j)), which change by the
-        // constant factor exp(-24 delta^2 / d^2) per node: one or two exp calls instead of l, and no
-        // ratio above one (nothing overflows; far nodes underflow to 0 harmlessly).
+        // constant factor exp(-24 delta^2 / d^2) per node: one or two exp calls instead of l,
+        // and no ratio above one (nothing overflows; far nodes underflow to 0 harmlessly).
         let w = self.inv_width_sq;
         let expo = |s: f64| (sum_sq - 2.0 * s * sum + 12.0 * s * s).max(0.0) * w;
         let vertex = sum / 12.0;

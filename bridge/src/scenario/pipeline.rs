@@ -9,11 +9,12 @@
 //! Each stage sums up its own boats' figures over the block ([`BoatAcc`]). The last stage
 //! hands each block back to the first, which, before it fills the block again, merges the
 //! figures, computes what needs every boat at once (the separation) and writes the log: the
-//! first stage is the one that waits (in the paper's graph the last stage's boats hear four
-//! boats, the first's two), so it takes that work. No stage waits for a later one, so the threads meet once per block (32
-//! steps for the paper), not at every step. Each boat's controller, plant and figures go through the same operations
-//! on the same inputs in the same order whatever the stages, so the results are bit-for-bit
-//! the same for any number of them (tested), one included.
+//! first stage is the one with time to spare (in the paper's graph the last stage's boats hear
+//! four boats, the first's two), so it takes that work. A stage needs nothing from a later
+//! one but free blocks, so the threads meet once per block (32 steps for the paper), not at
+//! every step. Each boat's controller, plant and figures go through the same operations on the
+//! same inputs in the same order whatever the stages, so the results are bit-for-bit the same
+//! for any number of them (tested), one included.
 //!
 //! Stages are cut from a topological order of the graph (Kahn's algorithm, lowest boat first);
 //! boats on a cycle of the graph, and every boat hearing one, go into the last stage. A graph
