@@ -298,6 +298,7 @@ impl Vessel {
 
     /// The lumped function for a nominal inertia `mbar`: `f = tau - Mbar nu_dot` evaluated with
     /// the true dynamics at the current state and the last applied force.
+    ///
     /// `nu_dot` is the first stage of [`Vessel::step`] with the last applied force: the same
     /// sums as `M^-1 (tau + R^T b - C(nu) nu - D(nu) nu)` with full matrices (the skipped
     /// structural zeros only add exact zeros), from the heading's cached `(sin, cos)`.
@@ -378,8 +379,9 @@ impl Vessel {
         let add = |a: &[f64; 3], k: &[f64; 3], h: f64| {
             [a[0] + k[0] * h, a[1] + k[1] * h, a[2] + k[2] * h]
         };
-        // One sin_cos per step (of the new heading, at the end): a stage's heading is psi0 + h r (eta_dot's last entry is r),
-        // whose sine and cosine follow from psi0's by the angle-addition formulas.
+        // One sin_cos per step (of the new heading, at the end): a stage's heading is
+        // psi0 + h r (eta_dot's last entry is r), whose sine and cosine follow from psi0's by
+        // the angle-addition formulas.
         let sc0 = self.heading_sc;
         let (e1, n1) = self.stage(&nu0, sc0, &tau, b);
         let (e2, n2) = self.stage(

@@ -196,7 +196,7 @@ impl BoatAcc {
         }
         let e = s.eta - eta_d - offset;
         // sqrt(x^2 + y^2), not hypot: errors of metres square far inside f64's range, and
-        // libm's hypot (guarding against overflow) costs ten times as much per sample.
+        // libm's hypot (guarding against overflow) takes about ten times the instructions.
         let err = (e.x * e.x + e.y * e.y).sqrt();
         if err >= SETTLE_BAND_M || !err.is_finite() {
             self.settled_since = None;

@@ -518,12 +518,11 @@ impl Env<'_> {
             let done = block.first_k + len > self.steps || block.stop.is_some();
             next_k = block.first_k + len;
             if role.last {
-                block.stepped = true;
-            }
-            if role.first && role.last {
-                // One stage: the block is through every stage now.
-                block.stepped = false;
-                if let Some(sink) = sink.as_deref_mut() {
+                if !role.first {
+                    // Back to the first stage, which feeds it.
+                    block.stepped = true;
+                } else if let Some(sink) = sink.as_deref_mut() {
+                    // One stage: the block is through every stage now.
                     if self.feed(block, sink, &mut ended) {
                         break;
                     }
