@@ -21,13 +21,18 @@
 //! that is one cycle runs on one thread.
 //!
 //! Blocks circulate as indices over bounded channels; a block's buffers are sized once, so the
-//! loop allocates nothing per step. A two-thread runner that met at every step was tried
-//! earlier and gained nothing (docs/performance.md).
+//! loop allocates nothing per step. Up to 32 blocks circulate (about 2 MB, [`block_count`]), so
+//! that a stage whose core is taken for a moment does not stop the others at once, and a
+//! stage with a core of its own polls for its next block for a while before it sleeps
+//! ([`next_block`]): a run then wakes a sleeping thread a few dozen times, not thousands. A
+//! two-thread runner that met at every step was tried earlier and gained nothing
+//! (docs/performance.md).
 
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
-use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::mpsc::{sync_channel, Receiver, RecvError, SyncSender, TryRecvError};
 use std::sync::{Mutex, MutexGuard};
+use std::time::{Duration, Instant};
 
 use flotilla_sim::physics::Vessel;
 use indicatif::ProgressBar;
@@ -41,6 +46,47 @@ use crate::control::{Graph, Reference, ReferencePath, RunningSwarm, Swarm, Swarm
 /// (docs/performance.md).
 fn block_steps(n: usize) -> usize {
     (2048 / n.max(1)).clamp(1, 32)
+}
+
+/// Blocks in circulation for `stages` stages of blocks of `bytes` bytes: as many as fit in
+/// about 2 MB, at least two more than the stages and at most 32. The first stage can run that
+/// many blocks, less one, ahead of the last, so a stage that is held up (its core taken for a
+/// moment) does not stop the others at once: 32 blocks of the paper's 32 steps are about
+/// 1.5 ms of stepping. At 1000 boats (540 KB blocks) this is the old `stages + 2`.
+fn block_count(stages: usize, bytes: usize) -> usize {
+    let lo = stages + 2;
+    (BLOCKS_BYTES / bytes.max(1)).clamp(lo, lo.max(32))
+}
+
+/// The memory [`block_count`] fills with blocks.
+const BLOCKS_BYTES: usize = 2 << 20;
+
+/// How long a stage waits for its next block by polling before it sleeps, when every stage has
+/// a core of its own. A stage that sleeps at every block hand-off pays a wake-up each time
+/// (thousands per paper run, and on a virtual machine a woken virtual CPU may wait for the host
+/// first); one block of the paper is about 60-100 us of stepping. 50 us and 200 us measured the
+/// same (docs/performance.md); the shorter wastes less where another process wants the core.
+const POLL_BEFORE_SLEEP: Duration = Duration::from_micros(50);
+
+/// The next block from `input`: polled for up to `poll`, then waited for.
+fn next_block(input: &Receiver<usize>, poll: Duration) -> Result<usize, RecvError> {
+    if !poll.is_zero() {
+        let t0 = Instant::now();
+        loop {
+            // A few polls between clock reads.
+            for _ in 0..64 {
+                match input.try_recv() {
+                    Ok(id) => return Ok(id),
+                    Err(TryRecvError::Disconnected) => return Err(RecvError),
+                    Err(TryRecvError::Empty) => std::hint::spin_loop(),
+                }
+            }
+            if t0.elapsed() >= poll {
+                break;
+            }
+        }
+    }
+    input.recv()
 }
 
 /// Split the boats into at most `threads` stages, each hearing only boats of its own or earlier
@@ -270,7 +316,16 @@ pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ende
         });
     }
     let b = block_steps(n);
-    let count = built.len() + 2;
+    let block_bytes = b * n * (std::mem::size_of::<Heard>() + std::mem::size_of::<BoatSample>())
+        + n * std::mem::size_of::<BoatAcc>();
+    let count = block_count(built.len(), block_bytes);
+    // Poll only where no stage waits for a core that a polling one holds.
+    let cores = std::thread::available_parallelism().map_or(1, usize::from);
+    let poll = if built.len() > 1 && built.len() <= cores {
+        POLL_BEFORE_SLEEP
+    } else {
+        Duration::ZERO
+    };
     let blocks: Vec<Mutex<Block>> = (0..count)
         .map(|_| {
             Mutex::new(Block {
@@ -309,6 +364,7 @@ pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ende
         dt_s: plan.dt_s,
         block_steps: b,
         n,
+        poll,
     };
     let stages_used = built.len();
     let ended = std::thread::scope(|scope| {
@@ -366,6 +422,8 @@ struct Env<'a> {
     dt_s: f64,
     block_steps: usize,
     n: usize,
+    /// How long a stage polls for its next block before it sleeps ([`next_block`]).
+    poll: Duration,
 }
 
 /// Where a stage stands in the pipeline: the first fills blocks and feeds the sink with the
@@ -453,7 +511,7 @@ impl Env<'_> {
             k_done: 0,
             stop_reason: None,
         };
-        while let Ok(id) = input.recv() {
+        while let Ok(id) = next_block(input, self.poll) {
             let mut guard = lock(&self.blocks[id]);
             let block = &mut *guard;
             if role.first {
@@ -631,5 +689,37 @@ mod tests {
         assert_eq!(block_steps(1000), 2);
         assert_eq!(block_steps(100_000), 1);
         assert_eq!(block_steps(0), 32);
+    }
+
+    #[test]
+    fn block_count_fills_about_2_mb_within_its_bounds() {
+        // The paper's blocks (6 boats, 32 steps, about 50 KB): 32 of them.
+        assert_eq!(block_count(2, 50_000), 32);
+        // 1000 boats, 2 steps (about 540 KB): never fewer than the stages and two.
+        assert_eq!(block_count(2, 540_000), 4);
+        // Some 400 KB blocks: as many as fit in 2 MB.
+        assert_eq!(block_count(2, 400_000), 5);
+        // More stages than 30: still two spare blocks.
+        assert_eq!(block_count(40, 50_000), 42);
+        assert_eq!(block_count(1, 0), 32);
+    }
+
+    #[test]
+    fn next_block_takes_what_is_queued_and_ends_when_the_sender_has_gone() {
+        for poll in [Duration::ZERO, POLL_BEFORE_SLEEP] {
+            let (tx, rx) = sync_channel::<usize>(4);
+            tx.send(7).unwrap();
+            tx.send(3).unwrap();
+            assert_eq!(next_block(&rx, poll), Ok(7));
+            assert_eq!(next_block(&rx, poll), Ok(3));
+            // Sent while the receiver polls or sleeps.
+            let sender = std::thread::spawn(move || {
+                std::thread::sleep(Duration::from_millis(5));
+                tx.send(9).unwrap();
+            });
+            assert_eq!(next_block(&rx, poll), Ok(9));
+            sender.join().unwrap();
+            assert_eq!(next_block(&rx, poll), Err(RecvError));
+        }
     }
 }

@@ -122,13 +122,26 @@ impl Trajectory {
     }
 
     /// Write as CSV: one row per sample time; columns `t_s`, the leader's pose, then per boat
-    /// (1-based `bN_`) eta, nu, nu_hat, tau, z1, f, f_hat (empty cells where unknown).
+    /// (1-based `bN_`) eta, nu, nu_hat, tau, z1, f, f_hat (empty cells where unknown). The
+    /// rows are formatted on every available core ([`Trajectory::write_csv_on`]).
     ///
     /// # Errors
     /// Any write error.
     pub fn write_csv<W: Write>(&self, out: W) -> io::Result<()> {
-        let mut w = io::BufWriter::with_capacity(1 << 20, out);
-        write!(w, "t_s,eta_d_x_m,eta_d_y_m,eta_d_psi_rad")?;
+        let cores = std::thread::available_parallelism().map_or(1, usize::from);
+        self.write_csv_on(out, cores)
+    }
+
+    /// [`Trajectory::write_csv`] with the rows formatted on `threads` threads (at least one),
+    /// a run of rows (about 2 MB of text) each, written in order: the same bytes for any
+    /// number of threads. Formatting floats is most of the work (the paper's 400 s give 40,000
+    /// rows of 130 numbers, 69 MB).
+    ///
+    /// # Errors
+    /// Any write error.
+    pub fn write_csv_on<W: Write>(&self, mut out: W, threads: usize) -> io::Result<()> {
+        let threads = threads.max(1);
+        let mut head = String::from("t_s,eta_d_x_m,eta_d_y_m,eta_d_psi_rad");
         let groups: [(&str, [&str; 3]); 7] = [
             ("", ["x_m", "y_m", "psi_rad"]),
             ("", ["u_mps", "v_mps", "r_radps"]),
@@ -141,35 +154,80 @@ impl Trajectory {
         for i in 0..self.len() {
             for (prefix, cols) in &groups {
                 for c in cols {
-                    write!(w, ",b{}_{prefix}{c}", i + 1)?;
+                    head.push_str(&format!(",b{}_{prefix}{c}", i + 1));
                 }
             }
         }
-        writeln!(w)?;
-        let put = |w: &mut io::BufWriter<W>, v: Option<&Vec3>| -> io::Result<()> {
+        head.push('\n');
+        out.write_all(head.as_bytes())?;
+        // A row is at most about 16 bytes per number.
+        let row_bytes = 16 * (4 + 21 * self.len());
+        let run = (CSV_RUN_BYTES / row_bytes).max(1);
+        let mut bufs: Vec<Vec<u8>> = vec![Vec::new(); threads];
+        let mut k0 = 0;
+        while k0 < self.samples() {
+            let runs = |t: usize| {
+                let lo = (k0 + t * run).min(self.samples());
+                lo..(lo + run).min(self.samples())
+            };
+            let mut result = Ok(());
+            std::thread::scope(|scope| {
+                let (own, others) = bufs.split_first_mut().expect("at least one buffer");
+                let spawned: Vec<_> = others
+                    .iter_mut()
+                    .enumerate()
+                    .filter(|(t, _)| !runs(t + 1).is_empty())
+                    .map(|(t, buf)| scope.spawn(move || self.format_rows(runs(t + 1), buf)))
+                    .collect();
+                result = self.format_rows(runs(0), own);
+                for s in spawned {
+                    let r = s.join().unwrap_or_else(|e| std::panic::resume_unwind(e));
+                    if result.is_ok() {
+                        result = r;
+                    }
+                }
+            });
+            result?;
+            for (t, buf) in bufs.iter().enumerate() {
+                if !runs(t).is_empty() {
+                    out.write_all(buf)?;
+                }
+            }
+            k0 += threads * run;
+        }
+        out.flush()
+    }
+
+    /// The CSV rows of `rows` into `buf` (cleared first).
+    fn format_rows(&self, rows: std::ops::Range<usize>, buf: &mut Vec<u8>) -> io::Result<()> {
+        buf.clear();
+        let put = |w: &mut Vec<u8>, v: Option<&Vec3>| -> io::Result<()> {
             match v {
                 Some(v) => write!(w, ",{:.7e},{:.7e},{:.7e}", v.x, v.y, v.z),
-                None => write!(w, ",,,"),
+                None => w.write_all(b",,,"),
             }
         };
-        for k in 0..self.samples() {
-            write!(w, "{:.6}", self.time_s[k])?;
-            put(&mut w, Some(&self.reference[k]))?;
+        for k in rows {
+            write!(buf, "{:.6}", self.time_s[k])?;
+            put(buf, Some(&self.reference[k]))?;
             for b in &self.boats {
                 let s = &b[k];
-                put(&mut w, Some(&s.eta))?;
-                put(&mut w, s.nu.as_ref())?;
-                put(&mut w, Some(&s.nu_hat))?;
-                put(&mut w, Some(&s.tau))?;
-                put(&mut w, Some(&s.z1))?;
-                put(&mut w, s.f.as_ref())?;
-                put(&mut w, Some(&s.f_hat))?;
+                put(buf, Some(&s.eta))?;
+                put(buf, s.nu.as_ref())?;
+                put(buf, Some(&s.nu_hat))?;
+                put(buf, Some(&s.tau))?;
+                put(buf, Some(&s.z1))?;
+                put(buf, s.f.as_ref())?;
+                put(buf, Some(&s.f_hat))?;
             }
-            writeln!(w)?;
+            buf.push(b'\n');
         }
-        w.flush()
+        Ok(())
     }
 }
+
+/// About how much text [`Trajectory::write_csv_on`] formats per thread before it writes.
+const CSV_RUN_BYTES: usize = 2 << 20;
 
 /// Wrap an angle to (-pi, pi].
 pub fn wrap_pi(a: f64) -> f64 {
@@ -178,5 +236,72 @@ pub fn wrap_pi(a: f64) -> f64 {
         w - std::f64::consts::TAU
     } else {
         w
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One boat, `samples` instants, every other one without the simulation-only columns.
+    fn trajectory(samples: usize) -> Trajectory {
+        let mut t = Trajectory::with_capacity(
+            vec!["b1".into()],
+            vec![Vec3::new(1.0, 0.0, 0.0)],
+            Vec3::new(1.0, 1.0, 0.5),
+            Vec3::new(2.0, 2.0, 1.5),
+            "proposed",
+            true,
+            true,
+            0.001,
+            samples,
+        );
+        for k in 0..samples {
+            let x = k as f64 * 0.37 - 1e3;
+            let v = Vec3::new(x, -x / 7.0, 1.0 / (x + 0.5));
+            let known = k % 2 == 0;
+            let s = BoatSample {
+                eta: v,
+                nu: known.then_some(v * 2.0),
+                nu_hat: v * 3.0,
+                tau: v * 4.0,
+                tau_cmd: known.then_some(v * 5.0),
+                z1: v * 6.0,
+                f: known.then_some(v * 7.0),
+                f_hat: v * 8.0,
+            };
+            t.push(k as f64 * 0.01, v * 0.5, &[s]);
+        }
+        t
+    }
+
+    #[test]
+    fn csv_is_the_same_bytes_for_any_thread_count() {
+        // 12,000 rows of one boat are more than two threads' runs of rows.
+        let t = trajectory(12_000);
+        let mut one = Vec::new();
+        t.write_csv_on(&mut one, 1).unwrap();
+        let text = String::from_utf8(one.clone()).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 12_001);
+        assert!(lines[0].starts_with("t_s,eta_d_x_m,eta_d_y_m,eta_d_psi_rad,b1_x_m,"));
+        assert!(lines[0].ends_with(",b1_f_hat_r_nm"));
+        assert_eq!(lines[0].split(',').count(), 4 + 21);
+        assert!(
+            lines[1].starts_with("0.000000,-5.0000000e2,"),
+            "{}",
+            lines[1]
+        );
+        assert!(lines[2].contains(",,,"), "{}", lines[2]);
+        assert!(lines.iter().all(|l| l.split(',').count() == 25));
+        for threads in [0, 2, 3, 7] {
+            let mut many = Vec::new();
+            t.write_csv_on(&mut many, threads).unwrap();
+            assert!(many == one, "{threads} threads wrote other bytes");
+        }
+        // No rows: the header only.
+        let mut empty = Vec::new();
+        trajectory(0).write_csv_on(&mut empty, 4).unwrap();
+        assert_eq!(empty, lines[0].bytes().chain([b'\n']).collect::<Vec<u8>>());
     }
 }
