@@ -386,7 +386,11 @@ fn paper_signed_demo_keeps_formation() {
         i += 8 + 12 + usize::from(f[1]) + 13;
     }
     assert_eq!(i, raw.len(), "the tlog ends mid-frame");
-    assert!(n_signed > 100_000, "{n_signed} frames");
+    // At least 60 s at 50 Hz of each boat's LOCAL_POSITION_NED and ATTITUDE and of the
+    // bridge's RC_CHANNELS_OVERRIDE: 6 x 3000 x 3. How many more depends on the wall clock:
+    // in lockstep the simulated boats run on past 60 s while the demo shuts down (81,822 to
+    // 167,043 frames seen on one machine), so a bound above the 60 s is a bound on speed.
+    assert!(n_signed >= 6 * 3_000 * 3, "{n_signed} frames");
     // The .tlog holds only frames that passed the check: every boat's positions are there,
     // 60 s at 50 Hz.
     let log = read_tlog(&out.join("demo.tlog"));
