@@ -52,9 +52,13 @@ fn block_steps(n: usize) -> usize {
 /// about 2 MB, at least two more than the stages and at most 32. The first stage can run that
 /// many blocks, less one, ahead of the last, so a stage that is held up (its core taken for a
 /// moment) does not stop the others at once: 32 blocks of the paper's 32 steps are about
-/// 1.5 ms of stepping. At 1000 boats (540 KB blocks) this is the old `stages + 2`.
+/// 1.5 ms of stepping. At 1000 boats (540 KB blocks) this is the old `stages + 2`, and so is it
+/// for one stage, which has nothing to run ahead of.
 fn block_count(stages: usize, bytes: usize) -> usize {
     let lo = stages + 2;
+    if stages <= 1 {
+        return lo;
+    }
     (BLOCKS_BYTES / bytes.max(1)).clamp(lo, lo.max(32))
 }
 
@@ -701,7 +705,9 @@ mod tests {
         assert_eq!(block_count(2, 400_000), 5);
         // More stages than 30: still two spare blocks.
         assert_eq!(block_count(40, 50_000), 42);
-        assert_eq!(block_count(1, 0), 32);
+        assert_eq!(block_count(2, 0), 32);
+        // One stage runs ahead of nothing: three blocks, as before.
+        assert_eq!(block_count(1, 50_000), 3);
     }
 
     #[test]
