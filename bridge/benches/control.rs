@@ -7,7 +7,7 @@
 use criterion::{criterion_group, criterion_main, Criterion};
 use flotilla::config::Config;
 use flotilla::control::{Controller, Neighbour, ReferencePath, Vec3};
-use flotilla::scenario::{self, RunOptions};
+use flotilla::scenario::{self, Isa, RunOptions};
 use flotilla_sim::physics::{Vessel, VesselParams, VesselState};
 use std::f64::consts::PI;
 use std::hint::black_box;
@@ -82,10 +82,12 @@ fn vessel_step(c: &mut Criterion) {
 }
 
 /// The paper scenario exactly as `flotilla simulate --config config/paper.toml --threads N`
-/// runs it (stepping, metrics and the trajectory log; no file output).
-fn run_paper_scenario(cfg: &Config, threads: usize) -> f64 {
+/// runs it (stepping, metrics and the trajectory log; no file output), on the widest
+/// instruction set this processor runs or on `isa`.
+fn run_paper_scenario(cfg: &Config, threads: usize, isa: Option<Isa>) -> f64 {
     let options = RunOptions {
         threads: Some(threads),
+        isa,
         ..RunOptions::default()
     };
     let r = scenario::run(cfg, &options).expect("paper scenario");
@@ -93,17 +95,24 @@ fn run_paper_scenario(cfg: &Config, threads: usize) -> f64 {
     r.metrics.blf_ratio_max
 }
 
-/// One thread and two (the pipeline of docs/performance.md), one after the other in one run:
-/// read their ratio, not the absolute figures, on a shared machine.
+/// One thread and two (the pipeline of docs/performance.md), on the default instruction set
+/// and on the portable one (`--isa portable`), one after the other in one run: read their
+/// ratios, not the absolute figures, on a shared machine.
 fn full_scenario(c: &mut Criterion) {
     let mut g = c.benchmark_group("paper_scenario");
     g.sample_size(10);
     let cfg = Config::paper();
     g.bench_function("six_boats_400s_dt_1ms", |b| {
-        b.iter(|| black_box(run_paper_scenario(&cfg, 1)))
+        b.iter(|| black_box(run_paper_scenario(&cfg, 1, None)))
     });
     g.bench_function("six_boats_400s_dt_1ms_two_threads", |b| {
-        b.iter(|| black_box(run_paper_scenario(&cfg, 2)))
+        b.iter(|| black_box(run_paper_scenario(&cfg, 2, None)))
+    });
+    g.bench_function("six_boats_400s_dt_1ms_portable", |b| {
+        b.iter(|| black_box(run_paper_scenario(&cfg, 1, Some(Isa::Portable))))
+    });
+    g.bench_function("six_boats_400s_dt_1ms_two_threads_portable", |b| {
+        b.iter(|| black_box(run_paper_scenario(&cfg, 2, Some(Isa::Portable))))
     });
     g.finish();
 }

@@ -1,15 +1,21 @@
-//! `flotilla simulate --threads N`: the pipelined runner (flotilla::scenario::pipeline) gives
-//! bit-for-bit the run of one thread, for every thread count, on runs that complete and on
-//! runs that stop early in either stage.
+//! `flotilla simulate --threads N --isa I`: the pipelined runner (flotilla::scenario::pipeline)
+//! gives bit-for-bit the run of one thread on the portable instruction set, for every thread
+//! count and every instruction set this processor runs, on runs that complete and on runs that
+//! stop early in either stage.
 
 use flotilla::config::Config;
 use flotilla::control::Vec3;
-use flotilla::scenario::{self, RunOptions, RunResult};
+use flotilla::scenario::{self, Isa, RunOptions, RunResult};
 
 fn run(cfg: &Config, duration_s: f64, threads: usize) -> RunResult {
+    run_on(cfg, duration_s, threads, Isa::Portable)
+}
+
+fn run_on(cfg: &Config, duration_s: f64, threads: usize, isa: Isa) -> RunResult {
     let options = RunOptions {
         duration_s: Some(duration_s),
         threads: Some(threads),
+        isa: Some(isa),
         ..RunOptions::default()
     };
     assert_eq!(
@@ -17,21 +23,33 @@ fn run(cfg: &Config, duration_s: f64, threads: usize) -> RunResult {
         threads.min(cfg.boats.len()),
         "the paper's graph is acyclic: every thread count up to six is used"
     );
-    scenario::run(cfg, &options).unwrap_or_else(|e| panic!("{e}"))
+    let r = scenario::run(cfg, &options).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.metrics.stepping_isa.as_deref(), Some(isa.name()));
+    r
 }
 
-/// Runs with 2, 3 and 6 threads equal the one-thread run in every metric but the wall time,
-/// and in every logged sample.
+/// Runs with 2, 3 and 6 threads, and with one and two threads on every other instruction set
+/// this processor runs, equal the portable one-thread run in every metric but the wall time
+/// and the instruction set, and in every logged sample.
 fn assert_same_for_every_thread_count(cfg: &Config, duration_s: f64) -> RunResult {
     let one = run(cfg, duration_s, 1);
-    for threads in [2, 3, 6] {
-        let other = run(cfg, duration_s, threads);
+    let mut others: Vec<(usize, Isa)> = [2, 3, 6].map(|t| (t, Isa::Portable)).to_vec();
+    for isa in Isa::ALL.into_iter().filter(|i| *i != Isa::Portable) {
+        if isa.available() {
+            others.extend([(1, isa), (2, isa)]);
+        } else {
+            eprintln!("{isa} is not available on this processor: not compared");
+        }
+    }
+    for (threads, isa) in others {
+        let other = run_on(cfg, duration_s, threads, isa);
         let mut m = other.metrics.clone();
         m.wall_time_s = one.metrics.wall_time_s;
-        assert_eq!(m, one.metrics, "{threads} threads: metrics differ");
+        m.stepping_isa.clone_from(&one.metrics.stepping_isa);
+        assert_eq!(m, one.metrics, "{threads} threads on {isa}: metrics differ");
         assert!(
             other.trajectory == one.trajectory,
-            "{threads} threads: trajectories differ"
+            "{threads} threads on {isa}: trajectories differ"
         );
     }
     one
@@ -82,4 +100,28 @@ fn zero_threads_is_refused_by_name() {
     };
     let err = scenario::run(&Config::paper(), &options).expect_err("refused");
     assert!(err.to_string().contains("--threads"), "{err}");
+}
+
+/// Without `--isa` the run takes the widest instruction set this processor runs; one it does
+/// not run is refused by the option's name.
+#[test]
+fn the_default_instruction_set_is_the_widest_available_and_a_missing_one_is_refused() {
+    let options = RunOptions {
+        duration_s: Some(0.1),
+        ..RunOptions::default()
+    };
+    let r = scenario::run(&Config::paper(), &options).expect("runs");
+    assert_eq!(r.metrics.stepping_isa.as_deref(), Some(Isa::best().name()));
+    for isa in Isa::ALL.into_iter().filter(|i| !i.available()) {
+        let options = RunOptions {
+            isa: Some(isa),
+            ..options.clone()
+        };
+        let err = scenario::run(&Config::paper(), &options).expect_err("refused");
+        let text = err.to_string();
+        assert!(
+            text.contains("--isa") && text.contains(isa.name()),
+            "{text}"
+        );
+    }
 }

@@ -182,6 +182,7 @@ impl VesselParams {
     }
 
     /// Clip a commanded force to the actuator limits (identity when unsaturated).
+    #[inline]
     pub fn saturate(&self, tau_body_n: &Vector3<f64>) -> Vector3<f64> {
         if !self.saturated {
             return *tau_body_n;
@@ -302,6 +303,7 @@ impl Vessel {
     /// `nu_dot` is the first stage of [`Vessel::step`] with the last applied force: the same
     /// sums as `M^-1 (tau + R^T b - C(nu) nu - D(nu) nu)` with full matrices (the skipped
     /// structural zeros only add exact zeros), from the heading's cached `(sin, cos)`.
+    #[inline(always)]
     pub fn lumped_force_for(&self, mbar: &Matrix3<f64>) -> Vector3<f64> {
         let s = &self.state;
         let tau = [self.tau_applied.x, self.tau_applied.y, self.tau_applied.z];
@@ -364,6 +366,13 @@ impl Vessel {
     /// held over the step; the disturbance is advanced once per step (Euler-Maruyama).
     /// Returns the applied force.
     pub fn step(&mut self, tau_cmd: &Vector3<f64>, dt_s: f64) -> Vector3<f64> {
+        self.step_inline(tau_cmd, dt_s)
+    }
+
+    /// [`Vessel::step`] forced inline, for a caller's loop compiled for a wider instruction
+    /// set (the bridge's in-process scenario). Same operations, same results.
+    #[inline(always)]
+    pub fn step_inline(&mut self, tau_cmd: &Vector3<f64>, dt_s: f64) -> Vector3<f64> {
         let tau_v = self.params.saturate(tau_cmd);
         let tau = [tau_v.x, tau_v.y, tau_v.z];
         let b_arr = [
@@ -417,6 +426,7 @@ impl Vessel {
         tau_v
     }
 
+    #[inline(always)]
     fn advance_disturbance(&mut self, dt_s: f64) {
         let d = self.params.disturbance;
         // The decay and the noise scale depend only on dt: work them out when dt changes

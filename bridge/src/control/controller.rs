@@ -130,7 +130,7 @@ impl State {
     /// `x * 0` is 0 for a finite x and NaN otherwise: sums of those instead of 42 branches,
     /// in independent lanes (a NaN reaches the total whatever the order, so the order is free
     /// and the adds need not wait for each other).
-    #[inline]
+    #[inline(always)]
     fn is_finite(&self) -> bool {
         let mut acc = [0.0f64; 3];
         for v in [
@@ -423,6 +423,23 @@ impl Controller {
         reference: &Reference,
         dt_s: f64,
     ) -> Result<ControlOutput, ControlError> {
+        self.step_inline(eta_meas, neighbours, reference, dt_s)
+    }
+
+    /// [`Controller::step`], forced inline with everything it calls on the normal path, so
+    /// that a loop compiled for a wider instruction set takes the whole step with it (the
+    /// scenario's stepping, `scenario::pipeline`). Same operations, same results.
+    ///
+    /// # Errors
+    /// As [`Controller::step`].
+    #[inline(always)]
+    pub fn step_inline(
+        &mut self,
+        eta_meas: &Vec3,
+        neighbours: &[Neighbour],
+        reference: &Reference,
+        dt_s: f64,
+    ) -> Result<ControlOutput, ControlError> {
         if !finite(eta_meas) {
             return Err(ControlError::NonFinite { what: "eta_meas" });
         }
@@ -610,7 +627,7 @@ impl Controller {
 
     /// Eq. 51 from the current states: `tau_c = -K2 z2 + W_hat^T h + Mbar (nu_rd - L1 beta)`,
     /// `z2 = nu_hat - nu_r - beta` (Eq. 49); `f_hat = W_hat^T h`.
-    #[inline]
+    #[inline(always)]
     fn proposed_tau_c(&self, f_hat: &Vec3) -> Vec3 {
         let g = &self.params.gains;
         let s = self.st();
@@ -621,7 +638,7 @@ impl Controller {
     /// Eq. 45 (z1, heading differences wrapped) and Eq. 47 (alpha, with
     /// `kappa = 2 a_id + d_i / 2` and `z3_l = z1_l / (k_b_l^2 - z1_l^2)`); alpha is `None`
     /// outside the barrier set. `neigh` yields `(eta_j, R(psi_j) nu_hat_j, mu_j, a_ij)`.
-    #[inline]
+    #[inline(always)]
     fn kinematic(
         &self,
         at: &Ends<'_>,
@@ -659,6 +676,7 @@ impl Controller {
     /// start point (h(zeta) and the command tau_c that the ADS compares with the applied
     /// force). With `n = 1` this is the plain discretisation: new measurement and alpha held,
     /// ADS input `tau - tau_c` of the last call.
+    #[inline(always)]
     fn integrate(
         &mut self,
         end: &Ends<'_>,
@@ -766,6 +784,7 @@ impl Controller {
     }
 
     /// Push the held pose for every grid point passed (the grid is `internal_step_s` from 0).
+    #[inline(always)]
     fn advance_history(&mut self, eta: &Vec3) {
         let step = self.params.internal_step_s;
         // time_s >= 0: the cast truncates, which is floor here (and avoids a libm call).
@@ -788,6 +807,7 @@ impl Controller {
     /// `W(t) = a(t) W0 + h q(t)^T` with `a_dot = -k_w a`, `q_dot = gamma p - k_w q` (a(0) = 1,
     /// q(0) = 0) and `W^T h = a W0^T h + |h|^2 q`: RK4 on (a, q) is RK4 on W exactly, at the cost
     /// of four scalars instead of 9 x 3 per stage.
+    #[inline(always)]
     fn rk4(&mut self, held: &Held<'_>, c0: &Vec3, hs: f64, from: usize) {
         let to = self.cur;
         let st = &self.states[from];
@@ -952,7 +972,7 @@ impl Controller {
 
 /// The barrier term of Eq. 47, `z3_l = z1_l / (k_b_l^2 - z1_l^2)`, for `|z1_l| < k_b_l`
 /// (the caller checks the set: outside it the sign flips and the law pushes the wrong way).
-#[inline]
+#[inline(always)]
 pub fn barrier_z3(z1: &Vec3, k_b: &Vec3) -> Vec3 {
     Vec3::from_fn(|l, _| z1[l] / (k_b[l] * k_b[l] - z1[l] * z1[l]))
 }

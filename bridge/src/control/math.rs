@@ -27,7 +27,7 @@ pub struct Rot {
 
 impl Rot {
     /// The rotation of heading `heading_rad`.
-    #[inline]
+    #[inline(always)]
     pub fn new(heading_rad: f64) -> Self {
         let (s, c) = heading_rad.sin_cos();
         Self { c, s }
@@ -115,7 +115,7 @@ fn wrap_angle_slow(angle_rad: f64) -> f64 {
 }
 
 /// Clip each axis of `tau` to `[-tau_max_l, tau_max_l]`.
-#[inline]
+#[inline(always)]
 pub fn saturate(tau: &Vec3, tau_max: &Vec3) -> Vec3 {
     Vec3::new(
         tau.x.clamp(-tau_max.x, tau_max.x),
@@ -125,7 +125,7 @@ pub fn saturate(tau: &Vec3, tau_max: &Vec3) -> Vec3 {
 }
 
 /// `a - b` with the heading part wrapped to (-pi, pi].
-#[inline]
+#[inline(always)]
 pub fn pose_diff(a: &Vec3, b: &Vec3) -> Vec3 {
     Vec3::new(a.x - b.x, a.y - b.y, wrap_angle(a.z - b.z))
 }

@@ -84,7 +84,7 @@ impl RbfLayer {
     }
 
     /// `h(zeta)` for the poses now, t_d ago and 2 t_d ago, and the previous applied force.
-    #[inline]
+    #[inline(always)]
     pub fn eval(&self, eta_now: &Vec3, eta_d1: &Vec3, eta_d2: &Vec3, tau_prev: &Vec3) -> HVec {
         let z = [
             eta_now.component_mul(&self.inv_eta_scale),
@@ -235,7 +235,7 @@ impl PoseHistory {
     }
 
     /// Append the sample of the next grid point.
-    #[inline]
+    #[inline(always)]
     pub fn push(&mut self, eta: &Vec3) {
         self.head += 1;
         if self.head == self.buf.len() {

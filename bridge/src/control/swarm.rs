@@ -230,6 +230,22 @@ impl RunningSwarm {
         reference: &Reference,
         dt_s: f64,
     ) -> Result<&[ControlOutput], SwarmError> {
+        self.step_part_inline(etas, nu_hats, reference, dt_s)
+    }
+
+    /// [`RunningSwarm::step_part`] forced inline, with [`Controller::step_inline`] (for a
+    /// loop compiled for a wider instruction set). Same operations, same results.
+    ///
+    /// # Errors
+    /// As [`RunningSwarm::step_part`].
+    #[inline(always)]
+    pub fn step_part_inline(
+        &mut self,
+        etas: &[Vec3],
+        nu_hats: &mut [Vec3],
+        reference: &Reference,
+        dt_s: f64,
+    ) -> Result<&[ControlOutput], SwarmError> {
         let n = self.n;
         if etas.len() != n || nu_hats.len() != n {
             return Err(SwarmError {
@@ -250,7 +266,7 @@ impl RunningSwarm {
                 msg.nu_hat = nu_hats[j];
             }
             let out = self.controllers[m]
-                .step(&etas[i], msgs, reference, dt_s)
+                .step_inline(&etas[i], msgs, reference, dt_s)
                 .map_err(|source| SwarmError { boat: i, source })?;
             self.outputs[m] = out;
         }

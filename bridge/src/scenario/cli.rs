@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use super::{RunOptions, SpecFigures};
+use super::{Isa, RunOptions, SpecFigures};
 use crate::config::Config;
 use crate::control::{Law, ReferencePath};
 
@@ -46,6 +46,19 @@ pub struct SimulateArgs {
     /// The results are the same for any number.
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..=1024))]
     pub threads: Option<u64>,
+    /// The instruction set the boats are stepped on: `portable` (plain x86-64) or `x86-64-v3`
+    /// (AVX2 and FMA; refused where the processor lacks them). Default: the widest this
+    /// processor runs. The results are the same on each; the chosen one is `stepping_isa` in
+    /// metrics.json.
+    #[arg(long, value_parser = parse_isa)]
+    pub isa: Option<Isa>,
+}
+
+fn parse_isa(s: &str) -> Result<Isa, String> {
+    Isa::from_name(s).ok_or_else(|| {
+        let names: Vec<&str> = Isa::ALL.iter().map(|i| i.name()).collect();
+        format!("must be one of {}", names.join(", "))
+    })
 }
 
 /// Run `flotilla simulate`: validate, simulate, write outputs, print a summary table.
@@ -67,6 +80,7 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
         duration_s: args.duration_s,
         progress: true,
         threads: args.threads.and_then(|t| usize::try_from(t).ok()),
+        isa: args.isa,
     };
     let threads = super::stepping_threads(&config, &options)?;
     let result =
@@ -89,10 +103,11 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
         .flatten();
     println!("{}", m.summary_table(spec.as_ref()));
     println!(
-        "stepped {:.1} s of simulated time in {:.3} s wall on {threads} thread{}",
+        "stepped {:.1} s of simulated time in {:.3} s wall on {threads} thread{} ({})",
         m.sim_time_s,
         m.wall_time_s,
-        if threads == 1 { "" } else { "s" }
+        if threads == 1 { "" } else { "s" },
+        m.stepping_isa.as_deref().unwrap_or("?")
     );
     for f in written {
         println!("wrote {}", f.display());

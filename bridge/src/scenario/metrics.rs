@@ -62,6 +62,10 @@ pub struct Metrics {
     /// Wall-clock time spent stepping the simulation (s), file output excluded; 0 when
     /// computed from a recording.
     pub wall_time_s: f64,
+    /// The instruction set the stepping ran on (`scenario::Isa`: "portable" or "x86-64-v3");
+    /// absent when computed from a recording.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stepping_isa: Option<String>,
     /// Whether the run reached its planned duration.
     pub completed: bool,
     /// Why it stopped early (a controller error), if it did.
@@ -179,6 +183,7 @@ impl BoatAcc {
     }
 
     /// Add one instant: the leader's pose, the boat's offset, the barrier widths and its sample.
+    #[inline(always)]
     pub fn push(&mut self, time_s: f64, eta_d: &Vec3, offset: &Vec3, k_b: &Vec3, s: &BoatSample) {
         let ratio = s.z1.abs().component_div(k_b).max();
         if self.samples == 0 {
@@ -373,6 +378,7 @@ impl MetricsAccumulator {
             samples: self.samples,
             sim_time_s: self.last_t,
             wall_time_s,
+            stepping_isa: None,
             completed,
             stop_reason,
             blf_ratio_max: all.blf_max,

@@ -25,6 +25,7 @@
 //! on any recorded [`Trajectory`] (`flotilla demo` builds one from telemetry).
 
 pub mod cli;
+pub mod isa;
 pub mod metrics;
 pub mod pipeline;
 pub mod plots;
@@ -36,6 +37,7 @@ use std::time::Instant;
 use flotilla_sim::physics::Vessel;
 use nalgebra::Vector3;
 
+pub use isa::Isa;
 pub use metrics::{BoatMetrics, Metrics, MetricsAccumulator, SpecFigures};
 pub use trajectory::{wrap_pi, BoatSample, Trajectory};
 
@@ -60,6 +62,9 @@ pub struct RunOptions {
     /// `--threads`: at most this many threads step the boats (a pipeline of stages, see
     /// [`pipeline`]; same results for any number). `None`: one per available core.
     pub threads: Option<usize>,
+    /// `--isa`: the instruction set the stepping runs on ([`isa`]; same results on each).
+    /// `None`: the widest this processor runs.
+    pub isa: Option<Isa>,
 }
 
 /// What a run produced.
@@ -183,6 +188,7 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<RunResult, ScenarioE
     );
     let mut acc = MetricsAccumulator::new(names, offsets, k_b, tau_limit);
     let threads = threads(options)?;
+    let isa = isa(options)?;
 
     let bar = progress_bar(options.progress, steps as u64);
     let started = Instant::now();
@@ -195,6 +201,7 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<RunResult, ScenarioE
             mbars,
             steps,
             dt_s,
+            isa,
         },
         threads,
         pipeline::Sink {
@@ -209,7 +216,7 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<RunResult, ScenarioE
     let wall_time_s = started.elapsed().as_secs_f64();
     bar.finish_and_clear();
     let completed = stop_reason.is_none() && k_done == steps;
-    let metrics = acc.finish(
+    let mut metrics = acc.finish(
         law,
         sc.saturated,
         sc.network,
@@ -218,10 +225,26 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<RunResult, ScenarioE
         completed,
         stop_reason,
     );
+    metrics.stepping_isa = Some(isa.name().to_owned());
     Ok(RunResult {
         metrics,
         trajectory,
     })
+}
+
+/// `options.isa` if this processor runs it, or the widest it runs.
+fn isa(options: &RunOptions) -> Result<Isa, ScenarioError> {
+    match options.isa {
+        Some(isa) if !isa.available() => Err(ScenarioError::BadOption {
+            option: "--isa",
+            rule: format!(
+                "{isa} is not available on this processor (it runs {})",
+                Isa::best()
+            ),
+        }),
+        Some(isa) => Ok(isa),
+        None => Ok(Isa::best()),
+    }
 }
 
 /// `options.threads`, or one per available core.

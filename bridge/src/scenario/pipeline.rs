@@ -37,6 +37,7 @@ use std::time::{Duration, Instant};
 use flotilla_sim::physics::Vessel;
 use indicatif::ProgressBar;
 
+use super::isa::Isa;
 use super::metrics::BoatAcc;
 use super::{wrap_pi, BoatSample, MetricsAccumulator, Trajectory, Vec3};
 use crate::control::{Graph, Reference, ReferencePath, RunningSwarm, Swarm, SwarmError};
@@ -185,6 +186,7 @@ impl Stage {
     /// Step `k`: measure the members, read what they hear from earlier stages in `heard`,
     /// step their controllers and (unless `last`) their plants, and write their entries of
     /// `heard` (also on failure) and `samples`.
+    #[inline(always)]
     fn step(
         &mut self,
         reference: &Reference,
@@ -203,7 +205,7 @@ impl Stage {
         }
         let result = self
             .running
-            .step_part(&self.etas, &mut self.nu_hats, reference, dt_s)
+            .step_part_inline(&self.etas, &mut self.nu_hats, reference, dt_s)
             .map(|_| ());
         let members = self.running.members();
         for &i in members {
@@ -226,7 +228,7 @@ impl Stage {
             let tau = if last {
                 v.params().saturate(&out.tau)
             } else {
-                v.step(&out.tau, dt_s)
+                v.step_inline(&out.tau, dt_s)
             };
             samples[i] = BoatSample {
                 eta: state.eta,
@@ -244,6 +246,7 @@ impl Stage {
 }
 
 /// A plant's pose as its telemetry gives it: heading wrapped to (-pi, pi].
+#[inline(always)]
 pub(super) fn measured(v: &Vessel) -> Vec3 {
     let e = v.state().eta;
     Vec3::new(e.x, e.y, wrap_pi(e.z))
@@ -268,6 +271,8 @@ pub(super) struct Plan<'a> {
     pub mbars: Vec<nalgebra::Matrix3<f64>>,
     pub steps: usize,
     pub dt_s: f64,
+    /// The instruction set to step on; must be [`Isa::available`].
+    pub isa: Isa,
 }
 
 /// How a stepping loop ended.
@@ -369,6 +374,11 @@ pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ende
         block_steps: b,
         n,
         poll,
+        isa: if plan.isa.available() {
+            plan.isa
+        } else {
+            Isa::Portable
+        },
     };
     let stages_used = built.len();
     let ended = std::thread::scope(|scope| {
@@ -428,6 +438,7 @@ struct Env<'a> {
     n: usize,
     /// How long a stage polls for its next block before it sleeps ([`next_block`]).
     poll: Duration,
+    isa: Isa,
 }
 
 /// Where a stage stands in the pipeline: the first fills blocks and feeds the sink with the
@@ -493,6 +504,83 @@ impl Env<'_> {
         block.first_k + block.len > self.steps
     }
 
+    /// Step `stage`'s boats over `block`'s steps, on the instruction set chosen for the run
+    /// ([`Isa`]); the steps done (the block's length, or up to the failed step).
+    fn step_block(&self, stage: &mut Stage, block: &mut Block) -> usize {
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::X86_64V3 => {
+                // SAFETY: the run takes `Isa::X86_64V3` only where the processor has AVX2 and
+                // FMA (`Isa::available`, checked at run time in `scenario::run`), the features
+                // `step_block_v3` is compiled for.
+                #[allow(unsafe_code)]
+                unsafe {
+                    self.step_block_v3(stage, block)
+                }
+            }
+            _ => self.step_block_portable(stage, block),
+        }
+    }
+
+    /// [`Env::step_block_body`] for the build's own instruction set.
+    #[inline(never)]
+    fn step_block_portable(&self, stage: &mut Stage, block: &mut Block) -> usize {
+        self.step_block_body(stage, block)
+    }
+
+    /// [`Env::step_block_body`] compiled for x86-64-v3 (the whole step is inlined into it).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[inline(never)]
+    fn step_block_v3(&self, stage: &mut Stage, block: &mut Block) -> usize {
+        self.step_block_body(stage, block)
+    }
+
+    /// The steps of one block, inlined into each instruction set's copy.
+    #[inline(always)]
+    fn step_block_body(&self, stage: &mut Stage, block: &mut Block) -> usize {
+        let n = self.n;
+        let mut len = block.len;
+        for s in 0..len {
+            let k = block.first_k + s;
+            let t_s = k as f64 * self.dt_s;
+            let reference = self.leader.sample(t_s);
+            let rows = s * n..(s + 1) * n;
+            let dt = if k == 0 { 0.0 } else { self.dt_s };
+            let result = stage.step(
+                &reference,
+                dt,
+                k == self.steps,
+                &mut block.heard[rows.clone()],
+                &mut block.samples[rows],
+            );
+            if let Err(e) = result {
+                let earlier = match &block.stop {
+                    Some((ks, other)) => k < *ks || e.boat < other.boat,
+                    None => true,
+                };
+                if earlier {
+                    block.stop = Some((k, e));
+                }
+                len = s + 1;
+                break;
+            }
+            for &i in stage.running.members() {
+                block.figures[i].push(
+                    t_s,
+                    &reference.eta_d,
+                    &self.offsets[i],
+                    &self.k_b,
+                    &block.samples[s * n + i],
+                );
+            }
+            if block.stop.as_ref().is_some_and(|(ks, _)| *ks == k) {
+                break;
+            }
+        }
+        len
+    }
+
     /// Take blocks from `input`, step `stage` over them and pass them to `output`, until the
     /// block with the last step (or a failure) has passed or a neighbour stage has gone.
     /// The first stage fills a block's steps and, given the `sink`, feeds it each block that
@@ -507,7 +595,6 @@ impl Env<'_> {
         output: &SyncSender<usize>,
         mut sink: Option<&mut Sink<'_>>,
     ) -> Ended {
-        let n = self.n;
         let mut next_k = 0;
         // The first stage has filled the block that ends the run (or one that failed).
         let mut filled_all = false;
@@ -538,44 +625,7 @@ impl Env<'_> {
             for &i in stage.running.members() {
                 block.figures[i] = BoatAcc::new();
             }
-            let mut len = block.len;
-            for s in 0..len {
-                let k = block.first_k + s;
-                let t_s = k as f64 * self.dt_s;
-                let reference = self.leader.sample(t_s);
-                let rows = s * n..(s + 1) * n;
-                let dt = if k == 0 { 0.0 } else { self.dt_s };
-                let result = stage.step(
-                    &reference,
-                    dt,
-                    k == self.steps,
-                    &mut block.heard[rows.clone()],
-                    &mut block.samples[rows],
-                );
-                if let Err(e) = result {
-                    let earlier = match &block.stop {
-                        Some((ks, other)) => k < *ks || e.boat < other.boat,
-                        None => true,
-                    };
-                    if earlier {
-                        block.stop = Some((k, e));
-                    }
-                    len = s + 1;
-                    break;
-                }
-                for &i in stage.running.members() {
-                    block.figures[i].push(
-                        t_s,
-                        &reference.eta_d,
-                        &self.offsets[i],
-                        &self.k_b,
-                        &block.samples[s * n + i],
-                    );
-                }
-                if block.stop.as_ref().is_some_and(|(ks, _)| *ks == k) {
-                    break;
-                }
-            }
+            let len = self.step_block(stage, block);
             block.len = len;
             let done = block.first_k + len > self.steps || block.stop.is_some();
             next_k = block.first_k + len;
