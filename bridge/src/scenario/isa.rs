@@ -1,9 +1,9 @@
 //! The instruction set that the in-process stepping ([`super::pipeline`]) runs on.
 //!
 //! The released binary is built for plain x86-64 (SSE2), so that it runs on any x86-64 board.
-//! The stepping loop is compiled a second time for x86-64-v3 (AVX2 and FMA, the x86-64
-//! processors of 2013 on) and that copy is taken where the processor has them, found out at
-//! run time. The controller, the plant and the figures are forced inline into both copies
+//! The stepping loop is compiled a second time with AVX2 and FMA, the vector extensions of
+//! x86-64-v3 (most x86-64 processors since 2013, though not every small Atom, Celeron or
+//! Pentium), and that copy is taken where the processor has them, found out at run time. The controller, the plant and the figures are forced inline into both copies
 //! (`Controller::step_inline`, `Vessel::step_inline`), so each copy holds the whole step.
 //! Rust does not fuse a multiply and an add unless asked to (`mul_add`, which is exact either
 //! way), so both copies compute the same bits: only the instructions differ (VEX three-operand
