@@ -294,6 +294,12 @@ fn lock(m: &Mutex<Block>) -> MutexGuard<'_, Block> {
 /// # Errors
 /// A stage's boats cannot be started ([`Swarm::start_part`]).
 pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ended, SwarmError> {
+    // `step_block`'s `unsafe` call rests on this (`scenario::run` refuses the others).
+    assert!(
+        plan.isa.available(),
+        "{} is not available on this processor",
+        plan.isa
+    );
     let n = plan.eta0.len();
     let parts = stages(&plan.swarm.params().graph, threads);
     let mut stage_of = vec![0; n];
@@ -374,11 +380,7 @@ pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ende
         block_steps: b,
         n,
         poll,
-        isa: if plan.isa.available() {
-            plan.isa
-        } else {
-            Isa::Portable
-        },
+        isa: plan.isa,
     };
     let stages_used = built.len();
     let ended = std::thread::scope(|scope| {
@@ -510,8 +512,8 @@ impl Env<'_> {
         match self.isa {
             #[cfg(target_arch = "x86_64")]
             Isa::X86_64V3 => {
-                // SAFETY: the run takes `Isa::X86_64V3` only where the processor has AVX2 and
-                // FMA (`Isa::available`, checked at run time in `scenario::run`), the features
+                // SAFETY: `run` takes `Isa::X86_64V3` only where the processor has AVX2 and FMA
+                // (it asserts `Isa::available`, checked at run time), the features
                 // `step_block_v3` is compiled for.
                 #[allow(unsafe_code)]
                 unsafe {
