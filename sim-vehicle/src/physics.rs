@@ -263,6 +263,11 @@ impl Vessel {
         &self.state
     }
 
+    /// `state().eta.z.sin_cos()`, as the vessel keeps it (worked out once per heading).
+    pub fn heading_sin_cos(&self) -> (f64, f64) {
+        self.heading_sc
+    }
+
     /// Time since start (s).
     pub fn time_s(&self) -> f64 {
         self.time_s

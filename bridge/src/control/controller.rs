@@ -51,6 +51,19 @@ pub struct Neighbour {
     pub weight: f64,
 }
 
+/// Heading rotations a caller already has for one step, handed to
+/// [`Controller::step_inline`] so that it takes no `sin_cos` of its own for them: `own` is
+/// `Rot::new(eta_meas.z)` and `neighbours[k]` is `Rot::new(neighbours[k].eta.z)`, of exactly
+/// those angles (so the results keep their bits). The in-process scenario's plants keep their
+/// heading's sine and cosine, and each boat's rotation is shared by every boat that hears it.
+#[derive(Debug, Clone, Copy)]
+pub struct KnownRots<'a> {
+    /// `Rot::new(eta_meas.z)`.
+    pub own: Rot,
+    /// `Rot::new(neighbours[k].eta.z)`, one per neighbour, in the links' order.
+    pub neighbours: &'a [Rot],
+}
+
 impl Neighbour {
     /// The neighbour as it is predicted `dt_s` later (negative: earlier), holding its body
     /// velocity estimate ([`advance_pose`]: the exact arc of Eq. 1). Used when its sample is
@@ -423,19 +436,23 @@ impl Controller {
         reference: &Reference,
         dt_s: f64,
     ) -> Result<ControlOutput, ControlError> {
-        self.step_inline(eta_meas, neighbours, reference, dt_s)
+        self.step_inline(eta_meas, None, neighbours, reference, dt_s)
     }
 
     /// [`Controller::step`], forced inline with everything it calls on the normal path, so
     /// that a loop compiled for a wider instruction set takes the whole step with it (the
-    /// scenario's stepping, `scenario::pipeline`). Same operations, same results.
+    /// scenario's stepping, `scenario::pipeline`). Same operations, same results. With
+    /// `known` it takes the heading rotations from the caller instead of working them out
+    /// ([`KnownRots`]).
     ///
     /// # Errors
-    /// As [`Controller::step`].
+    /// As [`Controller::step`]; also [`ControlError::BadParams`] if `known` does not hold one
+    /// rotation per neighbour.
     #[inline(always)]
     pub fn step_inline(
         &mut self,
         eta_meas: &Vec3,
+        known: Option<KnownRots<'_>>,
         neighbours: &[Neighbour],
         reference: &Reference,
         dt_s: f64,
@@ -465,6 +482,12 @@ impl Controller {
                 rule: "one entry per link, in the links' order",
             });
         }
+        if known.is_some_and(|k| k.neighbours.len() != neighbours.len()) {
+            return Err(ControlError::BadParams {
+                key: "known.neighbours",
+                rule: "one rotation per neighbour",
+            });
+        }
         let mut d_i = 0.0;
         for n in neighbours {
             if !(all_finite([&n.eta, &n.nu_hat, &n.mu]) && n.weight.is_finite()) {
@@ -490,7 +513,15 @@ impl Controller {
         // Continuous heading: the RBF input and eta_hat's heading never jump by 2 pi.
         let psi = self.psi_cont + wrap_angle(eta_meas.z - self.psi_cont);
         let eta = Vec3::new(eta_meas.x, eta_meas.y, psi);
-        let rot = Rot::new(psi);
+        // psi is eta_meas.z itself unless the heading has turned past pi since the start (or
+        // rounds differently there): only then is the caller's rotation not psi's.
+        let rot = match known {
+            Some(k) if psi.to_bits() == eta_meas.z.to_bits() => {
+                debug_assert_eq!(k.own, Rot::new(psi));
+                k.own
+            }
+            _ => Rot::new(psi),
+        };
 
         // Eq. 45 and Eq. 47 at t_k from the new measurement.
         let ends = Ends {
@@ -501,8 +532,18 @@ impl Controller {
             a_i0,
             d_i,
         };
-        for (c, n) in self.cur_neigh.iter_mut().zip(neighbours) {
-            *c = (n.eta, Rot::new(n.eta.z).apply(&n.nu_hat));
+        match known {
+            Some(k) => {
+                for ((c, n), r) in self.cur_neigh.iter_mut().zip(neighbours).zip(k.neighbours) {
+                    debug_assert_eq!(*r, Rot::new(n.eta.z));
+                    *c = (n.eta, r.apply(&n.nu_hat));
+                }
+            }
+            None => {
+                for (c, n) in self.cur_neigh.iter_mut().zip(neighbours) {
+                    *c = (n.eta, Rot::new(n.eta.z).apply(&n.nu_hat));
+                }
+            }
         }
         let (z1, alpha_in_set) = self.kinematic(
             &ends,
@@ -980,26 +1021,21 @@ pub fn barrier_z3(z1: &Vec3, k_b: &Vec3) -> Vec3 {
 /// `dst = src a + h q^T` (`src` = `dst` if `None`).
 #[inline(always)]
 fn w_update(dst: &mut WMat, src: Option<&WMat>, h: &HVec, q: &Vec3, a: f64) {
-    // Column by column over the column-major storage, so that the loops run over contiguous
-    // slices (no index checks, and the compiler pairs the lanes).
+    // Into a local first: `src` and `dst` are the two state buffers picked at run time, so
+    // the compiler cannot tell that they never overlap and would keep every load before the
+    // previous store (27 scalar updates); from a local array to another it pairs the lanes.
+    let w0: [f64; 3 * MAX_NODES] = match src {
+        Some(s) => s.as_slice().try_into().expect("3 columns of MAX_NODES"),
+        None => dst.as_slice().try_into().expect("3 columns of MAX_NODES"),
+    };
     let h = h.as_slice();
-    let cols = dst.as_mut_slice().chunks_exact_mut(MAX_NODES).zip(q.iter());
-    match src {
-        Some(s) => {
-            for ((col, &ql), src_col) in cols.zip(s.as_slice().chunks_exact(MAX_NODES)) {
-                for ((d, &w0), &hj) in col.iter_mut().zip(src_col).zip(h) {
-                    *d = w0 * a + hj * ql;
-                }
-            }
-        }
-        None => {
-            for (col, &ql) in cols {
-                for (d, &hj) in col.iter_mut().zip(h) {
-                    *d = *d * a + hj * ql;
-                }
-            }
+    let mut out = [0.0f64; 3 * MAX_NODES];
+    for (l, &ql) in q.iter().enumerate() {
+        for j in 0..MAX_NODES {
+            out[l * MAX_NODES + j] = w0[l * MAX_NODES + j] * a + h[j] * ql;
         }
     }
+    dst.as_mut_slice().copy_from_slice(&out);
 }
 
 /// `x.ceil().max(1.0) as u64` for `x <= 1e6` (dt <= 10 s, step >= 1e-5 s) without the libm
@@ -1360,6 +1396,72 @@ mod tests {
         }
     }
     const PI_M: f64 = std::f64::consts::PI - 0.05;
+
+    #[test]
+    fn known_rotations_give_the_same_bits_and_are_checked() {
+        // A boat hearing the leader and one neighbour, its heading turning through pi twice:
+        // the caller's rotations (of the wrapped headings) give the same outputs, bit for bit,
+        // as the controller's own, also once its continuous heading has passed pi.
+        use std::f64::consts::PI;
+        let links = BoatLinks {
+            leader_weight: 1.0,
+            neighbours: vec![(1, 1.0)],
+        };
+        let p = ControllerParams::paper(mbar());
+        let pose = |t: f64, off: f64| {
+            let psi = 3.0 + 0.5 * t;
+            Vec3::new(0.2 * t + off, 0.1 * t, wrap_angle(psi + off))
+        };
+        let eta0 = pose(0.0, 0.01);
+        let mut own = Controller::new(p, links.clone(), Vec3::zeros(), eta0).unwrap();
+        let mut given = own.clone();
+        for k in 0..16_000 {
+            let t = k as f64 * 0.001;
+            let dt = if k == 0 { 0.0 } else { 0.001 };
+            let eta = pose(t, 0.01);
+            let nb = Neighbour {
+                eta: pose(t, -0.01),
+                nu_hat: Vec3::new(0.2, 0.05, 0.5),
+                mu: Vec3::zeros(),
+                weight: 1.0,
+            };
+            let r = Reference {
+                eta_d: pose(t, 0.0),
+                eta_d_dot: Vec3::new(0.2, 0.1, 0.5),
+                eta_d_ddot: Vec3::zeros(),
+            };
+            let a = own.step(&eta, &[nb], &r, dt);
+            let rots = [Rot::new(nb.eta.z)];
+            let known = KnownRots {
+                own: Rot::new(eta.z),
+                neighbours: &rots,
+            };
+            let b = given.step_inline(&eta, Some(known), &[nb], &r, dt);
+            assert_eq!(a, b, "step {k}");
+            assert!(a.is_ok(), "step {k}: {a:?}");
+        }
+        // 3 + 8 rad: the continuous heading went past pi (where psi is not eta_meas.z).
+        assert!(own.eta_hat().z > 3.0 * PI, "{}", own.eta_hat().z);
+        let before = (given.nu_hat(), given.eta_hat(), given.time_s());
+        let known = KnownRots {
+            own: Rot::new(0.0),
+            neighbours: &[],
+        };
+        assert!(matches!(
+            given.step_inline(
+                &Vec3::zeros(),
+                Some(known),
+                &[Neighbour::default()],
+                &Reference::default(),
+                0.001
+            ),
+            Err(ControlError::BadParams {
+                key: "known.neighbours",
+                ..
+            })
+        ));
+        assert_eq!(before, (given.nu_hat(), given.eta_hat(), given.time_s()));
+    }
 
     #[test]
     fn sub_steps_match_fine_steps() {

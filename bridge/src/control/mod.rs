@@ -24,9 +24,9 @@ pub mod rbf;
 pub mod reference;
 pub mod swarm;
 
-pub use controller::{ControlError, ControlOutput, Controller, Neighbour};
+pub use controller::{ControlError, ControlOutput, Controller, KnownRots, Neighbour};
 pub use graph::{BoatLinks, Graph, GraphError};
-pub use math::{rotation, saturate, wrap_angle};
+pub use math::{rotation, saturate, wrap_angle, Rot};
 pub use params::{ControllerParams, Gains, Law, RbfParams};
 pub use reference::{Reference, ReferencePath};
 pub use swarm::{BoatSpec, RunningSwarm, Swarm, SwarmError, SwarmParams};

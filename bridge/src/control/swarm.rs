@@ -4,8 +4,9 @@
 //! this step, as it would over a network. [`Swarm::new`] checks a fixed setup;
 //! [`Swarm::start`] makes a [`RunningSwarm`] from the initial poses. Stepping allocates nothing.
 
-use super::controller::{ControlError, ControlOutput, Controller, Neighbour};
+use super::controller::{ControlError, ControlOutput, Controller, KnownRots, Neighbour};
 use super::graph::Graph;
+use super::math::Rot;
 use super::params::ControllerParams;
 use super::reference::Reference;
 use super::Vec3;
@@ -161,6 +162,10 @@ impl Swarm {
             controllers,
             members: members.to_vec(),
             n,
+            rot_scratch: scratch
+                .iter()
+                .map(|msgs| vec![Rot { c: 1.0, s: 0.0 }; msgs.len()])
+                .collect(),
             scratch,
             nu_hat_prev: vec![Vec3::zeros(); n],
             outputs: vec![ControlOutput::default(); members.len()],
@@ -178,6 +183,8 @@ pub struct RunningSwarm {
     n: usize,
     /// Per member, its neighbours' messages (filled each step, never reallocated).
     scratch: Vec<Vec<Neighbour>>,
+    /// Per member, its neighbours' heading rotations when the caller has them.
+    rot_scratch: Vec<Vec<Rot>>,
     nu_hat_prev: Vec<Vec3>,
     outputs: Vec<ControlOutput>,
 }
@@ -230,29 +237,33 @@ impl RunningSwarm {
         reference: &Reference,
         dt_s: f64,
     ) -> Result<&[ControlOutput], SwarmError> {
-        self.step_part_inline(etas, nu_hats, reference, dt_s)
+        self.step_part_inline(etas, None, nu_hats, reference, dt_s)
     }
 
     /// [`RunningSwarm::step_part`] forced inline, with [`Controller::step_inline`] (for a
-    /// loop compiled for a wider instruction set). Same operations, same results.
+    /// loop compiled for a wider instruction set). Same operations, same results. `rots`, if
+    /// given, holds `Rot::new(etas[j].z)` for every boat j (only the entries of members and
+    /// of the boats they hear are read): each controller takes its own and its neighbours'
+    /// rotations from it ([`KnownRots`]) instead of a `sin_cos` per boat and link.
     ///
     /// # Errors
-    /// As [`RunningSwarm::step_part`].
+    /// As [`RunningSwarm::step_part`]; also if `rots` does not hold one entry per boat.
     #[inline(always)]
     pub fn step_part_inline(
         &mut self,
         etas: &[Vec3],
+        rots: Option<&[Rot]>,
         nu_hats: &mut [Vec3],
         reference: &Reference,
         dt_s: f64,
     ) -> Result<&[ControlOutput], SwarmError> {
         let n = self.n;
-        if etas.len() != n || nu_hats.len() != n {
+        if etas.len() != n || nu_hats.len() != n || rots.is_some_and(|r| r.len() != n) {
             return Err(SwarmError {
                 boat: etas.len().min(nu_hats.len()).min(n),
                 source: ControlError::BadParams {
                     key: "etas",
-                    rule: "one pose and one nu_hat per boat",
+                    rule: "one pose, one nu_hat and one rotation (if any) per boat",
                 },
             });
         }
@@ -265,8 +276,22 @@ impl RunningSwarm {
                 msg.eta = etas[j];
                 msg.nu_hat = nu_hats[j];
             }
+            let known = match rots {
+                Some(rots) => {
+                    let mine = &mut self.rot_scratch[m];
+                    for (r, &(j, _)) in mine.iter_mut().zip(&self.controllers[m].links().neighbours)
+                    {
+                        *r = rots[j];
+                    }
+                    Some(KnownRots {
+                        own: rots[i],
+                        neighbours: mine,
+                    })
+                }
+                None => None,
+            };
             let out = self.controllers[m]
-                .step_inline(&etas[i], msgs, reference, dt_s)
+                .step_inline(&etas[i], known, msgs, reference, dt_s)
                 .map_err(|source| SwarmError { boat: i, source })?;
             self.outputs[m] = out;
         }
@@ -370,6 +395,52 @@ mod tests {
         assert!(c0.nu_hat().norm() > 0.0);
         assert_eq!(running.len(), 2);
         assert_eq!(running.controller(1).nu_hat(), c1.nu_hat());
+    }
+
+    #[test]
+    fn given_rotations_step_like_the_swarm_and_are_checked() {
+        // Leader -> boat 1 -> boat 2, as above: step_part_inline with every boat's rotation
+        // handed in gives the outputs of step_part, bit for bit; a table of the wrong length
+        // is refused before anything steps.
+        let graph = Graph::new(&[vec![], vec![0]], &[true, false]).unwrap();
+        let mu = [Vec3::new(0.5, 0.0, 0.0), Vec3::new(-0.5, 0.0, 0.0)];
+        let boats = mu.iter().map(|m| spec(*m)).collect();
+        let swarm = Swarm::new(SwarmParams { graph, boats }).unwrap();
+        let eta0 = [Vec3::new(0.6, 0.1, 0.05), Vec3::new(-0.4, -0.1, 0.0)];
+        let mut plain = swarm.start(&eta0).unwrap();
+        let mut given = swarm.start(&eta0).unwrap();
+        let (mut nu_a, mut nu_b) = ([Vec3::zeros(); 2], [Vec3::zeros(); 2]);
+        let path = ReferencePath::Paper;
+        for k in 0..200 {
+            let dt = if k == 0 { 0.0 } else { 0.001 };
+            let t = f64::from(k) * 0.001;
+            let etas = [
+                eta0[0] + Vec3::new(0.1 * t, 0.0, 0.3 * t),
+                eta0[1] + Vec3::new(0.05 * t, 0.0, -0.2 * t),
+            ];
+            let rots = etas.map(|e| Rot::new(e.z));
+            let r = path.sample(t);
+            let a = plain.step_part(&etas, &mut nu_a, &r, dt).unwrap().to_vec();
+            let b = given
+                .step_part_inline(&etas, Some(&rots), &mut nu_b, &r, dt)
+                .unwrap();
+            assert_eq!(a, b, "step {k}");
+        }
+        let before = given.controller(1).time_s();
+        let err = given
+            .step_part_inline(
+                &eta0,
+                Some(&[Rot::new(0.0)]),
+                &mut nu_b,
+                &path.sample(0.2),
+                0.001,
+            )
+            .unwrap_err();
+        assert!(matches!(
+            err.source,
+            ControlError::BadParams { key: "etas", .. }
+        ));
+        assert_eq!(given.controller(1).time_s(), before);
     }
 
     #[test]

@@ -40,7 +40,7 @@ use indicatif::ProgressBar;
 use super::isa::Isa;
 use super::metrics::BoatAcc;
 use super::{wrap_pi, BoatSample, MetricsAccumulator, Trajectory, Vec3};
-use crate::control::{Graph, Reference, ReferencePath, RunningSwarm, Swarm, SwarmError};
+use crate::control::{Graph, Reference, ReferencePath, Rot, RunningSwarm, Swarm, SwarmError};
 
 /// Steps per block for `n` boats: at most 32 steps and about 2048 boat-steps (540 KB). Blocks
 /// of 4 to 32 steps got faster with size, 64 to 512 were no faster than 32
@@ -151,6 +151,8 @@ struct Heard {
     eta: Vec3,
     /// `nu_hat` of the previous step.
     nu_hat: Vec3,
+    /// `Rot::new(eta.z)`.
+    rot: Rot,
 }
 
 /// One block of steps: for every step a row of `n` entries per table.
@@ -180,6 +182,8 @@ struct Stage {
     /// One entry per boat of the swarm (members and the boats in `heard` are used).
     etas: Vec<Vec3>,
     nu_hats: Vec<Vec3>,
+    /// `Rot::new(etas[j].z)`, for the same entries.
+    rots: Vec<Rot>,
 }
 
 impl Stage {
@@ -197,21 +201,31 @@ impl Stage {
     ) -> Result<(), SwarmError> {
         let members = self.running.members();
         for (&i, v) in members.iter().zip(&self.vessels) {
-            self.etas[i] = measured(v);
+            let eta = measured(v);
+            self.etas[i] = eta;
+            self.rots[i] = measured_rot(v, &eta);
         }
         for &j in &self.heard {
             self.etas[j] = heard[j].eta;
             self.nu_hats[j] = heard[j].nu_hat;
+            self.rots[j] = heard[j].rot;
         }
         let result = self
             .running
-            .step_part_inline(&self.etas, &mut self.nu_hats, reference, dt_s)
+            .step_part_inline(
+                &self.etas,
+                Some(&self.rots),
+                &mut self.nu_hats,
+                reference,
+                dt_s,
+            )
             .map(|_| ());
         let members = self.running.members();
         for &i in members {
             heard[i] = Heard {
                 eta: self.etas[i],
                 nu_hat: self.nu_hats[i],
+                rot: self.rots[i],
             };
         }
         result?;
@@ -250,6 +264,20 @@ impl Stage {
 pub(super) fn measured(v: &Vessel) -> Vec3 {
     let e = v.state().eta;
     Vec3::new(e.x, e.y, wrap_pi(e.z))
+}
+
+/// `Rot::new(eta.z)` for `eta = measured(v)`: the plant's own sine and cosine of its heading
+/// where the telemetry's heading is the plant's (inside (-pi, pi]), else worked out.
+#[inline(always)]
+fn measured_rot(v: &Vessel, eta: &Vec3) -> Rot {
+    if eta.z.to_bits() == v.state().eta.z.to_bits() {
+        let (s, c) = v.heading_sin_cos();
+        let r = Rot { c, s };
+        debug_assert_eq!(r, Rot::new(eta.z));
+        r
+    } else {
+        Rot::new(eta.z)
+    }
 }
 
 /// The run's outputs, fed by the first stage: metrics, log, progress.
@@ -328,6 +356,7 @@ pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ende
             heard,
             etas: plan.eta0.to_vec(),
             nu_hats: vec![Vec3::zeros(); n],
+            rots: plan.eta0.iter().map(|e| Rot::new(e.z)).collect(),
         });
     }
     let b = block_steps(n);
@@ -349,7 +378,8 @@ pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ende
                 heard: vec![
                     Heard {
                         eta: Vec3::zeros(),
-                        nu_hat: Vec3::zeros()
+                        nu_hat: Vec3::zeros(),
+                        rot: Rot::new(0.0),
                     };
                     b * n
                 ],
