@@ -597,7 +597,7 @@ impl Controller {
             st.beta = saved.beta;
             let (d1, d2) = self.history.delayed();
             self.h_prev = self.layer.eval(&eta, d1, d2, &self.tau_applied);
-            self.wh_prev = self.states[self.cur].w.tr_mul(&self.h_prev);
+            self.wh_prev = wt_h(&self.states[self.cur].w, &self.h_prev);
             self.tau_applied = Vec3::zeros();
             self.tau_c_prev = Vec3::zeros();
             return Err(ControlError::BarrierBroken {
@@ -615,7 +615,7 @@ impl Controller {
             HVec::zeros()
         };
         let s = &self.states[self.cur];
-        let f_hat = s.w.tr_mul(&h);
+        let f_hat = wt_h(&s.w, &h);
         let tau_c = match self.params.law {
             // Eq. 49 and Eq. 51.
             Law::Proposed => self.proposed_tau_c(&f_hat),
@@ -640,7 +640,7 @@ impl Controller {
         if !finite(&tau_c) {
             // The states are finite (checked above) and time has advanced: keep them, and
             // assume the caller applies its safe action (nothing).
-            self.wh_prev = self.st().w.tr_mul(&self.h_prev);
+            self.wh_prev = wt_h(&self.st().w, &self.h_prev);
             self.tau_applied = Vec3::zeros();
             self.tau_c_prev = Vec3::zeros();
             return Err(ControlError::NonFinite { what: "tau_c" });
@@ -757,7 +757,7 @@ impl Controller {
                     h = self.layer.eval(&eta_s, d1, d2, &tau);
                 }
                 if self.params.law == Law::Proposed {
-                    let f_hat = self.st().w.tr_mul(&h);
+                    let f_hat = wt_h(&self.st().w, &h);
                     minv_ads = self.mbar_inv.mul(&(tau - self.proposed_tau_c(&f_hat)));
                 }
             }
@@ -813,10 +813,10 @@ impl Controller {
                 h: &h,
             };
             let c0 = if k == 0 {
-                debug_assert_eq!(self.wh_prev, self.states[from].w.tr_mul(&h));
+                debug_assert_eq!(self.wh_prev, wt_h(&self.states[from].w, &h));
                 self.wh_prev
             } else {
-                self.states[from].w.tr_mul(&h)
+                wt_h(&self.states[from].w, &h)
             };
             self.rk4(&held, &c0, hs, from);
             self.time_s += hs;
@@ -1016,6 +1016,23 @@ impl Controller {
 #[inline(always)]
 pub fn barrier_z3(z1: &Vec3, k_b: &Vec3) -> Vec3 {
     Vec3::from_fn(|l, _| z1[l] / (k_b[l] * k_b[l] - z1[l] * z1[l]))
+}
+
+/// `W^T h`: the sums of nalgebra's `tr_mul` (per column, the products of rows i and i + 4
+/// paired for the first eight rows and added in order, then the ninth) with one addition to
+/// zero per column instead of its nine, which gives the same bits.
+#[inline(always)]
+fn wt_h(w: &WMat, h: &HVec) -> Vec3 {
+    const { assert!(MAX_NODES == 9) };
+    let w: &[f64; 3 * MAX_NODES] = w.as_slice().try_into().expect("3 columns of MAX_NODES");
+    let h: &[f64; MAX_NODES] = h.as_slice().try_into().expect("MAX_NODES entries");
+    let col = |l: usize| {
+        let p = |i: usize| w[l * MAX_NODES + i] * h[i];
+        // The leading `0.0 +` is the one addition to zero that can change a result: it turns
+        // an all-negative-zero column's -0 into +0, as nalgebra's sum does.
+        0.0 + (p(0) + p(4)) + (p(1) + p(5)) + (p(2) + p(6)) + (p(3) + p(7)) + p(8)
+    };
+    Vec3::new(col(0), col(1), col(2))
 }
 
 /// `dst = src a + h q^T` (`src` = `dst` if `None`).
@@ -1396,6 +1413,36 @@ mod tests {
         }
     }
     const PI_M: f64 = std::f64::consts::PI - 0.05;
+
+    #[test]
+    fn wt_h_is_nalgebras_tr_mul_bit_for_bit() {
+        // Values of every sign and size, a column of zeros and one of negative zeros (whose
+        // sum nalgebra makes +0).
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        for round in 0..1000 {
+            let mut w = WMat::from_fn(|_, _| next() * 10f64.powi((round % 7) - 3));
+            let h = HVec::from_fn(|_, _| next().abs());
+            if round == 1 {
+                w.column_mut(1).fill(0.0);
+                w.column_mut(2).fill(-0.0);
+            }
+            let ours = wt_h(&w, &h);
+            let theirs = w.tr_mul(&h);
+            for l in 0..3 {
+                assert_eq!(
+                    ours[l].to_bits(),
+                    theirs[l].to_bits(),
+                    "round {round}, axis {l}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn known_rotations_give_the_same_bits_and_are_checked() {
