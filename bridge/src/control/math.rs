@@ -92,8 +92,9 @@ impl SparseMat3 {
 /// so a caller's finiteness check still sees it).
 #[inline(always)]
 pub fn wrap_angle(angle_rad: f64) -> f64 {
-    // The common case (already wrapped) inline; NaN fails the test and goes to the slow path.
-    if angle_rad > -PI && angle_rad <= PI {
+    // The common case (already wrapped) inline, in one comparison; NaN fails it and goes to
+    // the slow path, and so do -pi and pi, which it maps to pi.
+    if angle_rad.abs() < PI {
         return angle_rad;
     }
     wrap_angle_slow(angle_rad)
@@ -216,6 +217,33 @@ mod tests {
             let w = wrap_angle(a);
             assert!(w > -PI && w <= PI, "{a} -> {w}");
             assert!(((a - w) / TAU - ((a - w) / TAU).round()).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn wrap_fast_test_is_the_interval_test() {
+        // `|a| < pi` takes the fast path exactly where `-pi < a <= pi` did, but for pi itself,
+        // which the slow path gives back unchanged.
+        let two_tests = |a: f64| {
+            if a > -PI && a <= PI {
+                a
+            } else {
+                wrap_angle_slow(a)
+            }
+        };
+        let mut edges = vec![0.0, -0.0, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, f64::MAX];
+        for x in [PI, -PI, TAU, -TAU, 3.0 * PI, -3.0 * PI] {
+            edges.extend([x, x.next_up(), x.next_down()]);
+        }
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        for _ in 0..100_000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            edges.push(((x >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 40.0);
+        }
+        for a in edges {
+            assert_eq!(wrap_angle(a).to_bits(), two_tests(a).to_bits(), "{a}");
         }
     }
 }
