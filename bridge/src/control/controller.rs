@@ -457,6 +457,26 @@ impl Controller {
         reference: &Reference,
         dt_s: f64,
     ) -> Result<ControlOutput, ControlError> {
+        let mut out = ControlOutput::default();
+        self.step_into(eta_meas, known, neighbours, reference, dt_s, &mut out)
+            .map(|()| out)
+    }
+
+    /// [`Controller::step_inline`], writing the output into `out` (left as it was on an
+    /// error): a caller that keeps its outputs saves the copy.
+    ///
+    /// # Errors
+    /// As [`Controller::step_inline`].
+    #[inline(always)]
+    pub fn step_into(
+        &mut self,
+        eta_meas: &Vec3,
+        known: Option<KnownRots<'_>>,
+        neighbours: &[Neighbour],
+        reference: &Reference,
+        dt_s: f64,
+        out: &mut ControlOutput,
+    ) -> Result<(), ControlError> {
         if !finite(eta_meas) {
             return Err(ControlError::NonFinite { what: "eta_meas" });
         }
@@ -654,7 +674,7 @@ impl Controller {
         self.wh_prev = f_hat;
         self.tau_applied = tau;
         self.tau_c_prev = tau_c;
-        Ok(ControlOutput {
+        *out = ControlOutput {
             tau_cmd: tau_c,
             tau,
             z1,
@@ -663,7 +683,8 @@ impl Controller {
             nu_hat: s.nu_hat,
             eta_hat: s.eta_hat,
             f_hat,
-        })
+        };
+        Ok(())
     }
 
     /// Eq. 51 from the current states: `tau_c = -K2 z2 + W_hat^T h + Mbar (nu_rd - L1 beta)`,

@@ -290,10 +290,16 @@ impl RunningSwarm {
                 }
                 None => None,
             };
-            let out = self.controllers[m]
-                .step_inline(&etas[i], known, msgs, reference, dt_s)
+            self.controllers[m]
+                .step_into(
+                    &etas[i],
+                    known,
+                    msgs,
+                    reference,
+                    dt_s,
+                    &mut self.outputs[m],
+                )
                 .map_err(|source| SwarmError { boat: i, source })?;
-            self.outputs[m] = out;
         }
         Ok(&self.outputs)
     }
