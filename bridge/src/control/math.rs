@@ -231,7 +231,14 @@ mod tests {
                 wrap_angle_slow(a)
             }
         };
-        let mut edges = vec![0.0, -0.0, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, f64::MAX];
+        let mut edges = vec![
+            0.0,
+            -0.0,
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::MAX,
+        ];
         for x in [PI, -PI, TAU, -TAU, 3.0 * PI, -3.0 * PI] {
             edges.extend([x, x.next_up(), x.next_down()]);
         }

@@ -291,14 +291,7 @@ impl RunningSwarm {
                 None => None,
             };
             self.controllers[m]
-                .step_into(
-                    &etas[i],
-                    known,
-                    msgs,
-                    reference,
-                    dt_s,
-                    &mut self.outputs[m],
-                )
+                .step_into(&etas[i], known, msgs, reference, dt_s, &mut self.outputs[m])
                 .map_err(|source| SwarmError { boat: i, source })?;
         }
         Ok(&self.outputs)
