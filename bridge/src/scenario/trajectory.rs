@@ -230,10 +230,23 @@ impl Trajectory {
 const CSV_RUN_BYTES: usize = 2 << 20;
 
 /// Wrap an angle to (-pi, pi].
+#[inline(always)]
 pub fn wrap_pi(a: f64) -> f64 {
-    let w = a.rem_euclid(std::f64::consts::TAU);
-    if w > std::f64::consts::PI {
-        w - std::f64::consts::TAU
+    use std::f64::consts::{PI, TAU};
+    // Inside one turn `a % TAU` is `a` itself (fmod is exact): `rem_euclid` without its libm
+    // call, same operations after it, so the same bits (a heading is inside one turn at every
+    // step of a run).
+    let w = if a.abs() < TAU {
+        if a < 0.0 {
+            a + TAU
+        } else {
+            a
+        }
+    } else {
+        a.rem_euclid(TAU)
+    };
+    if w > PI {
+        w - TAU
     } else {
         w
     }
@@ -242,6 +255,33 @@ pub fn wrap_pi(a: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn wrap_pi_inside_a_turn_is_rem_euclid_bit_for_bit() {
+        use std::f64::consts::{PI, TAU};
+        let by_rem = |a: f64| {
+            let w = a.rem_euclid(TAU);
+            if w > PI {
+                w - TAU
+            } else {
+                w
+            }
+        };
+        let mut angles = vec![0.0, -0.0, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 1e300];
+        for x in [PI, -PI, TAU, -TAU, 2.5 * TAU] {
+            angles.extend([x, x.next_up(), x.next_down()]);
+        }
+        let mut x = 0x5851_f42d_4c95_7f2du64;
+        for _ in 0..100_000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            angles.push(((x >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 30.0);
+        }
+        for a in angles {
+            assert_eq!(wrap_pi(a).to_bits(), by_rem(a).to_bits(), "{a}");
+        }
+    }
 
     /// One boat, `samples` instants, every other one without the simulation-only columns.
     fn trajectory(samples: usize) -> Trajectory {
