@@ -1435,34 +1435,21 @@ mod tests {
     }
     const PI_M: f64 = std::f64::consts::PI - 0.05;
 
-    #[test]
-    fn wt_h_is_nalgebras_tr_mul_bit_for_bit() {
-        // Values of every sign and size, a column of zeros and one of negative zeros (whose
-        // sum nalgebra makes +0).
-        let mut x = 0x9e37_79b9_7f4a_7c15u64;
-        let mut next = || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-        };
-        for round in 0..1000 {
-            let mut w = WMat::from_fn(|_, _| next() * 10f64.powi((round % 7) - 3));
-            let h = HVec::from_fn(|_, _| next().abs());
-            if round == 1 {
-                w.column_mut(1).fill(0.0);
-                w.column_mut(2).fill(-0.0);
-            }
-            let ours = wt_h(&w, &h);
-            let theirs = w.tr_mul(&h);
-            for l in 0..3 {
-                assert_eq!(
-                    ours[l].to_bits(),
-                    theirs[l].to_bits(),
-                    "round {round}, axis {l}"
-                );
-            }
+    /// `wt_h` and nalgebra's `tr_mul` bit for bit.
+    fn assert_wt_h_is_tr_mul(w: &WMat, h: &HVec) {
+        let (ours, theirs) = (wt_h(w, h), w.tr_mul(h));
+        for l in 0..3 {
+            assert_eq!(ours[l].to_bits(), theirs[l].to_bits(), "axis {l}: {w} {h}");
         }
+    }
+
+    #[test]
+    fn wt_h_is_tr_mul_on_zero_columns() {
+        // A column of zeros and one of negative zeros, whose sum nalgebra makes +0.
+        let mut w = WMat::from_fn(|j, l| (j as f64 - 4.0) * (l as f64 + 0.5));
+        w.column_mut(1).fill(0.0);
+        w.column_mut(2).fill(-0.0);
+        assert_wt_h_is_tr_mul(&w, &HVec::from_fn(|j, _| 0.1 * j as f64));
     }
 
     #[test]
@@ -1610,6 +1597,14 @@ mod tests {
     }
 
     proptest! {
+        #[test]
+        fn wt_h_is_tr_mul(
+            w in proptest::collection::vec(-1e3f64..1e3, 3 * MAX_NODES),
+            h in proptest::array::uniform9(0.0f64..1.0),
+        ) {
+            assert_wt_h_is_tr_mul(&WMat::from_column_slice(&w), &HVec::from(h));
+        }
+
         #[test]
         fn saturation_never_exceeds_its_limit(
             t in proptest::array::uniform3(-1e300f64..1e300),

@@ -220,17 +220,19 @@ mod tests {
         }
     }
 
+    /// `wrap_angle` as it was, with the interval test `-pi < a <= pi`.
+    fn wrap_by_interval(a: f64) -> f64 {
+        if a > -PI && a <= PI {
+            a
+        } else {
+            wrap_angle_slow(a)
+        }
+    }
+
     #[test]
-    fn wrap_fast_test_is_the_interval_test() {
+    fn wrap_fast_test_is_the_interval_test_at_the_edges() {
         // `|a| < pi` takes the fast path exactly where `-pi < a <= pi` did, but for pi itself,
         // which the slow path gives back unchanged.
-        let two_tests = |a: f64| {
-            if a > -PI && a <= PI {
-                a
-            } else {
-                wrap_angle_slow(a)
-            }
-        };
         let mut edges = vec![
             0.0,
             -0.0,
@@ -242,15 +244,19 @@ mod tests {
         for x in [PI, -PI, TAU, -TAU, 3.0 * PI, -3.0 * PI] {
             edges.extend([x, x.next_up(), x.next_down()]);
         }
-        let mut x = 0x2545_f491_4f6c_dd1du64;
-        for _ in 0..100_000 {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            edges.push(((x >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 40.0);
-        }
         for a in edges {
-            assert_eq!(wrap_angle(a).to_bits(), two_tests(a).to_bits(), "{a}");
+            assert_eq!(
+                wrap_angle(a).to_bits(),
+                wrap_by_interval(a).to_bits(),
+                "{a}"
+            );
+        }
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn wrap_fast_test_is_the_interval_test(a in -40.0f64..40.0) {
+            proptest::prop_assert_eq!(wrap_angle(a).to_bits(), wrap_by_interval(a).to_bits());
         }
     }
 }

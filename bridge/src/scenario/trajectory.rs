@@ -256,30 +256,33 @@ pub fn wrap_pi(a: f64) -> f64 {
 mod tests {
     use super::*;
 
-    #[test]
-    fn wrap_pi_inside_a_turn_is_rem_euclid_bit_for_bit() {
+    /// `wrap_pi` as it was, with `rem_euclid` for every angle.
+    fn wrap_by_rem(a: f64) -> f64 {
         use std::f64::consts::{PI, TAU};
-        let by_rem = |a: f64| {
-            let w = a.rem_euclid(TAU);
-            if w > PI {
-                w - TAU
-            } else {
-                w
-            }
-        };
+        let w = a.rem_euclid(TAU);
+        if w > PI {
+            w - TAU
+        } else {
+            w
+        }
+    }
+
+    #[test]
+    fn wrap_pi_is_rem_euclid_at_the_edges() {
+        use std::f64::consts::{PI, TAU};
         let mut angles = vec![0.0, -0.0, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 1e300];
         for x in [PI, -PI, TAU, -TAU, 2.5 * TAU] {
             angles.extend([x, x.next_up(), x.next_down()]);
         }
-        let mut x = 0x5851_f42d_4c95_7f2du64;
-        for _ in 0..100_000 {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            angles.push(((x >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 30.0);
-        }
         for a in angles {
-            assert_eq!(wrap_pi(a).to_bits(), by_rem(a).to_bits(), "{a}");
+            assert_eq!(wrap_pi(a).to_bits(), wrap_by_rem(a).to_bits(), "{a}");
+        }
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn wrap_pi_is_rem_euclid(a in -30.0f64..30.0) {
+            proptest::prop_assert_eq!(wrap_pi(a).to_bits(), wrap_by_rem(a).to_bits());
         }
     }
 
