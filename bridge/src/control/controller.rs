@@ -52,7 +52,7 @@ pub struct Neighbour {
 }
 
 /// Heading rotations a caller already has for one step, handed to
-/// [`Controller::step_inline`] so that it takes no `sin_cos` of its own for them: `own` is
+/// [`Controller::step_into`] so that it takes no `sin_cos` of its own for them: `own` is
 /// `Rot::new(eta_meas.z)` and `neighbours[k]` is `Rot::new(neighbours[k].eta.z)`, of exactly
 /// those angles (so the results keep their bits). The in-process scenario's plants keep their
 /// heading's sine and cosine, and each boat's rotation is shared by every boat that hears it.
@@ -436,37 +436,21 @@ impl Controller {
         reference: &Reference,
         dt_s: f64,
     ) -> Result<ControlOutput, ControlError> {
-        self.step_inline(eta_meas, None, neighbours, reference, dt_s)
+        let mut out = ControlOutput::default();
+        self.step_into(eta_meas, None, neighbours, reference, dt_s, &mut out)
+            .map(|()| out)
     }
 
-    /// [`Controller::step`], forced inline with everything it calls on the normal path, so
-    /// that a loop compiled for a wider instruction set takes the whole step with it (the
-    /// scenario's stepping, `scenario::pipeline`). Same operations, same results. With
-    /// `known` it takes the heading rotations from the caller instead of working them out
-    /// ([`KnownRots`]).
+    /// [`Controller::step`] writing its output into `out` (left as it was on an error), forced
+    /// inline with everything it calls on the normal path, so that a loop compiled for a wider
+    /// instruction set takes the whole step with it (the scenario's stepping,
+    /// `scenario::pipeline`), and a caller that keeps its outputs saves the copy. Same
+    /// operations, same results. With `known` it takes the heading rotations from the caller
+    /// instead of working them out ([`KnownRots`]).
     ///
     /// # Errors
     /// As [`Controller::step`]; also [`ControlError::BadParams`] if `known` does not hold one
     /// rotation per neighbour.
-    #[inline(always)]
-    pub fn step_inline(
-        &mut self,
-        eta_meas: &Vec3,
-        known: Option<KnownRots<'_>>,
-        neighbours: &[Neighbour],
-        reference: &Reference,
-        dt_s: f64,
-    ) -> Result<ControlOutput, ControlError> {
-        let mut out = ControlOutput::default();
-        self.step_into(eta_meas, known, neighbours, reference, dt_s, &mut out)
-            .map(|()| out)
-    }
-
-    /// [`Controller::step_inline`], writing the output into `out` (left as it was on an
-    /// error): a caller that keeps its outputs saves the copy.
-    ///
-    /// # Errors
-    /// As [`Controller::step_inline`].
     #[inline(always)]
     pub fn step_into(
         &mut self,
@@ -1491,7 +1475,10 @@ mod tests {
                 own: Rot::new(eta.z),
                 neighbours: &rots,
             };
-            let b = given.step_inline(&eta, Some(known), &[nb], &r, dt);
+            let mut out = ControlOutput::default();
+            let b = given
+                .step_into(&eta, Some(known), &[nb], &r, dt, &mut out)
+                .map(|()| out);
             assert_eq!(a, b, "step {k}");
             assert!(a.is_ok(), "step {k}: {a:?}");
         }
@@ -1503,12 +1490,13 @@ mod tests {
             neighbours: &[],
         };
         assert!(matches!(
-            given.step_inline(
+            given.step_into(
                 &Vec3::zeros(),
                 Some(known),
                 &[Neighbour::default()],
                 &Reference::default(),
-                0.001
+                0.001,
+                &mut ControlOutput::default(),
             ),
             Err(ControlError::BadParams {
                 key: "known.neighbours",

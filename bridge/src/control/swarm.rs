@@ -164,7 +164,7 @@ impl Swarm {
             n,
             rot_scratch: scratch
                 .iter()
-                .map(|msgs| vec![Rot { c: 1.0, s: 0.0 }; msgs.len()])
+                .map(|msgs| vec![Rot::new(0.0); msgs.len()])
                 .collect(),
             scratch,
             nu_hat_prev: vec![Vec3::zeros(); n],
@@ -240,7 +240,7 @@ impl RunningSwarm {
         self.step_part_inline(etas, None, nu_hats, reference, dt_s)
     }
 
-    /// [`RunningSwarm::step_part`] forced inline, with [`Controller::step_inline`] (for a
+    /// [`RunningSwarm::step_part`] forced inline, with [`Controller::step_into`] (for a
     /// loop compiled for a wider instruction set). Same operations, same results. `rots`, if
     /// given, holds `Rot::new(etas[j].z)` for every boat j (only the entries of members and
     /// of the boats they hear are read): each controller takes its own and its neighbours'

@@ -4,7 +4,7 @@
 //! The stepping loop is compiled a second time with AVX2 and FMA, the vector extensions of
 //! x86-64-v3 (most x86-64 processors since 2013, though not every small Atom, Celeron or
 //! Pentium), and that copy is taken where the processor has them, found out at run time. The controller, the plant and the figures are forced inline into both copies
-//! (`Controller::step_inline`, `Vessel::step_inline`), so each copy holds the whole step.
+//! (`Controller::step_into`, `Vessel::step_inline`), so each copy holds the whole step.
 //! Rust does not fuse a multiply and an add unless asked to (`mul_add`, which is exact either
 //! way), so both copies compute the same bits: only the instructions differ (VEX three-operand
 //! forms, wider registers). `bridge/tests/scenario_threads.rs` checks that.
