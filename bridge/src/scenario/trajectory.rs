@@ -58,7 +58,8 @@ pub struct Trajectory {
 
 impl Trajectory {
     /// An empty trajectory with room for `capacity` samples per boat (no allocation until
-    /// then).
+    /// then). The boats' buffers are advised huge pages ([`super::huge_pages`]): the paper
+    /// run's 52 MB then take about 100 page faults as they fill, not 13,000.
     #[allow(clippy::too_many_arguments)]
     pub fn with_capacity(
         names: Vec<String>,
@@ -72,6 +73,10 @@ impl Trajectory {
         capacity: usize,
     ) -> Self {
         let n = names.len();
+        let boats: Vec<Vec<BoatSample>> = (0..n).map(|_| Vec::with_capacity(capacity)).collect();
+        for b in &boats {
+            super::huge_pages::advise(b);
+        }
         Self {
             names,
             offsets,
@@ -83,7 +88,7 @@ impl Trajectory {
             step_s,
             time_s: Vec::with_capacity(capacity),
             reference: Vec::with_capacity(capacity),
-            boats: (0..n).map(|_| Vec::with_capacity(capacity)).collect(),
+            boats,
         }
     }
 
