@@ -5,7 +5,8 @@
 //! only boats of its own or earlier stages (a directed acyclic graph, such as the paper's chain
 //! 1 -> 2 -> ... -> 6 and 1 -> 6, or the scale lattice), the stages run one behind the other on
 //! their own threads: stage 0 steps its boats over a block of steps and hands the block on;
-//! stage 1 steps its boats over the same block, reading stage 0's poses and estimates from it.
+//! stage 1 steps its boats over the same block, reading stage 0's poses and estimates from it,
+//! and the leader's state at each step, which stage 0 samples once for every stage.
 //! Each stage sums up its own boats' figures over the block ([`BoatAcc`]). The last stage
 //! hands each block back to the first, which, before it fills the block again, merges the
 //! figures, computes what needs every boat at once (the separation) and writes the log: the
@@ -161,6 +162,9 @@ struct Block {
     first_k: usize,
     /// Steps in the block (the last one is the failed step if `stop` is set).
     len: usize,
+    /// The leader's state at each step, sampled by the first stage (the later stages and the
+    /// sink read it here instead of sampling the path again).
+    references: Vec<Reference>,
     heard: Vec<Heard>,
     samples: Vec<BoatSample>,
     /// Per boat, its figures over the block's steps (accumulated by its own stage).
@@ -361,6 +365,7 @@ pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ende
     }
     let b = block_steps(n);
     let block_bytes = b * n * (std::mem::size_of::<Heard>() + std::mem::size_of::<BoatSample>())
+        + b * std::mem::size_of::<Reference>()
         + n * std::mem::size_of::<BoatAcc>();
     let count = block_count(built.len(), block_bytes);
     // Poll only where no stage waits for a core that a polling one holds.
@@ -375,6 +380,7 @@ pub(super) fn run(plan: Plan<'_>, threads: usize, sink: Sink<'_>) -> Result<Ende
             Mutex::new(Block {
                 first_k: 0,
                 len: 0,
+                references: vec![Reference::default(); b],
                 heard: vec![
                     Heard {
                         eta: Vec3::zeros(),
@@ -498,7 +504,7 @@ impl Env<'_> {
                 for k in block.first_k..*ks {
                     let s = k - block.first_k;
                     let t_s = k as f64 * self.dt_s;
-                    let eta_d = self.leader.sample(t_s).eta_d;
+                    let eta_d = block.references[s].eta_d;
                     acc.push_boats(t_s, &eta_d, &block.samples[s * n..(s + 1) * n]);
                 }
             }
@@ -520,7 +526,7 @@ impl Env<'_> {
             sink.acc
                 .push_swarm(t_s, block.heard[rows.clone()].iter().map(|h| h.eta));
             if k.is_multiple_of(sink.log_every) {
-                let eta_d = self.leader.sample(t_s).eta_d;
+                let eta_d = block.references[k - block.first_k].eta_d;
                 sink.trajectory.push(t_s, eta_d, &block.samples[rows]);
             }
             if k.is_multiple_of(sink.bar_every) {
@@ -538,7 +544,7 @@ impl Env<'_> {
 
     /// Step `stage`'s boats over `block`'s steps, on the instruction set chosen for the run
     /// ([`Isa`]); the steps done (the block's length, or up to the failed step).
-    fn step_block(&self, stage: &mut Stage, block: &mut Block) -> usize {
+    fn step_block(&self, stage: &mut Stage, first: bool, block: &mut Block) -> usize {
         match self.isa {
             #[cfg(target_arch = "x86_64")]
             Isa::X86_64V3 => {
@@ -547,36 +553,40 @@ impl Env<'_> {
                 // `step_block_v3` is compiled for.
                 #[allow(unsafe_code)]
                 unsafe {
-                    self.step_block_v3(stage, block)
+                    self.step_block_v3(stage, first, block)
                 }
             }
-            _ => self.step_block_portable(stage, block),
+            _ => self.step_block_portable(stage, first, block),
         }
     }
 
     /// [`Env::step_block_body`] for the build's own instruction set.
     #[inline(never)]
-    fn step_block_portable(&self, stage: &mut Stage, block: &mut Block) -> usize {
-        self.step_block_body(stage, block)
+    fn step_block_portable(&self, stage: &mut Stage, first: bool, block: &mut Block) -> usize {
+        self.step_block_body(stage, first, block)
     }
 
     /// [`Env::step_block_body`] compiled for x86-64-v3 (the whole step is inlined into it).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     #[inline(never)]
-    fn step_block_v3(&self, stage: &mut Stage, block: &mut Block) -> usize {
-        self.step_block_body(stage, block)
+    fn step_block_v3(&self, stage: &mut Stage, first: bool, block: &mut Block) -> usize {
+        self.step_block_body(stage, first, block)
     }
 
-    /// The steps of one block, inlined into each instruction set's copy.
+    /// The steps of one block, inlined into each instruction set's copy. The `first` stage
+    /// samples the leader's path for the block's steps; the others read it from the block.
     #[inline(always)]
-    fn step_block_body(&self, stage: &mut Stage, block: &mut Block) -> usize {
+    fn step_block_body(&self, stage: &mut Stage, first: bool, block: &mut Block) -> usize {
         let n = self.n;
         let mut len = block.len;
         for s in 0..len {
             let k = block.first_k + s;
             let t_s = k as f64 * self.dt_s;
-            let reference = self.leader.sample(t_s);
+            if first {
+                block.references[s] = self.leader.sample(t_s);
+            }
+            let reference = block.references[s];
             let rows = s * n..(s + 1) * n;
             let dt = if k == 0 { 0.0 } else { self.dt_s };
             let result = stage.step(
@@ -657,7 +667,7 @@ impl Env<'_> {
             for &i in stage.running.members() {
                 block.figures[i] = BoatAcc::new();
             }
-            let len = self.step_block(stage, block);
+            let len = self.step_block(stage, role.first, block);
             block.len = len;
             let done = block.first_k + len > self.steps || block.stop.is_some();
             next_k = block.first_k + len;
