@@ -583,10 +583,13 @@ impl Env<'_> {
         for s in 0..len {
             let k = block.first_k + s;
             let t_s = k as f64 * self.dt_s;
-            if first {
-                block.references[s] = self.leader.sample(t_s);
-            }
-            let reference = block.references[s];
+            let reference = if first {
+                let r = self.leader.sample(t_s);
+                block.references[s] = r;
+                r
+            } else {
+                block.references[s]
+            };
             let rows = s * n..(s + 1) * n;
             let dt = if k == 0 { 0.0 } else { self.dt_s };
             let result = stage.step(
