@@ -304,26 +304,35 @@ impl MetricsAccumulator {
     /// Add one instant: the leader's pose and one sample per boat.
     pub fn push(&mut self, time_s: f64, eta_d: &Vec3, samples: &[BoatSample]) {
         self.push_boats(time_s, eta_d, samples);
-        self.push_swarm(time_s, samples.iter().map(|s| s.eta));
+        self.push_swarm(time_s, samples, |s| &s.eta);
     }
 
     /// Add one instant's swarm-wide figures only (the separation, from every boat's pose in
-    /// order); the per-boat figures come separately, through [`MetricsAccumulator::merge_boat`].
-    pub fn push_swarm(&mut self, time_s: f64, etas: impl Iterator<Item = Vec3> + Clone) {
+    /// order: `eta(&items[i])` is boat i's); the per-boat figures come separately, through
+    /// [`MetricsAccumulator::merge_boat`].
+    pub fn push_swarm<T>(&mut self, time_s: f64, items: &[T], eta: impl Fn(&T) -> &Vec3) {
         self.samples += 1;
         self.last_t = time_s;
         // The smallest squared distance, then one square root: sqrt is monotonic and correctly
-        // rounded, so this is the smallest of the distances bit for bit.
-        let mut rest = etas.clone();
-        let mut min_sq: Option<f64> = None;
-        for a in etas {
-            rest.next();
-            for b in rest.clone() {
-                let d_sq = (a.xy() - b.xy()).norm_squared();
-                min_sq = Some(min_sq.map_or(d_sq, |m| m.min(d_sq)));
+        // rounded, so this is the smallest of the distances bit for bit. `dx^2 + dy^2` is
+        // nalgebra's `norm_squared` of the difference (which adds it to zero: the same for a
+        // sum of squares), on plain floats. A pair with a non-finite pose gives NaN, which
+        // the comparison passes over; with no finite pair the instant adds nothing.
+        let mut min_sq = f64::INFINITY;
+        for (i, a) in items.iter().enumerate() {
+            let a = eta(a);
+            for b in &items[i + 1..] {
+                let b = eta(b);
+                let (dx, dy) = (a.x - b.x, a.y - b.y);
+                let d_sq = dx * dx + dy * dy;
+                // One comparison (NaN compares false), not `f64::min`'s NaN handling.
+                if d_sq < min_sq {
+                    min_sq = d_sq;
+                }
             }
         }
-        if let Some(d) = min_sq.map(f64::sqrt) {
+        if min_sq < f64::INFINITY {
+            let d = min_sq.sqrt();
             self.min_sep = Some(self.min_sep.map_or(d, |m| m.min(d)));
         }
     }
@@ -665,7 +674,54 @@ mod tests {
         assert_eq!(t.metrics().vel_est_rms_after_20s, None);
     }
 
+    /// The separation as it was first written: nalgebra's `norm_squared` of every pair's
+    /// difference, the smallest through `f64::min`, one square root.
+    fn separation_by_nalgebra(etas: &[Vec3]) -> Option<f64> {
+        let mut min_sq: Option<f64> = None;
+        for (i, a) in etas.iter().enumerate() {
+            for b in &etas[i + 1..] {
+                let d_sq = (a.xy() - b.xy()).norm_squared();
+                min_sq = Some(min_sq.map_or(d_sq, |m| m.min(d_sq)));
+            }
+        }
+        min_sq.map(f64::sqrt)
+    }
+
+    fn separation_pushed(etas: &[Vec3]) -> Option<f64> {
+        let mut acc = MetricsAccumulator::new(
+            vec![String::new(); etas.len()],
+            vec![Vec3::zeros(); etas.len()],
+            Vec3::repeat(1.0),
+            Vec3::repeat(1.0),
+        );
+        acc.push_swarm(0.0, etas, |e| e);
+        acc.min_sep
+    }
+
+    #[test]
+    fn separation_passes_over_non_finite_poses_and_needs_two_boats() {
+        let nan = Vec3::new(f64::NAN, 0.0, 0.0);
+        let (a, b) = (Vec3::new(0.0, 0.0, 0.0), Vec3::new(3.0, 4.0, 1.0));
+        assert_eq!(separation_pushed(&[a, nan, b]), Some(5.0));
+        assert_eq!(separation_pushed(&[nan, a]), None);
+        assert_eq!(separation_pushed(&[a]), None);
+        assert_eq!(separation_pushed(&[]), None);
+        // Two boats on the same spot: 0, not "no pair".
+        assert_eq!(separation_pushed(&[b, b]), Some(0.0));
+    }
+
     proptest::proptest! {
+        /// The separation equals nalgebra's formula bit for bit, for any finite poses.
+        #[test]
+        fn separation_equals_nalgebras_formula_bit_for_bit(
+            xy in proptest::collection::vec((-1e4f64..1e4, -1e4f64..1e4), 0..12),
+        ) {
+            let etas: Vec<Vec3> = xy.iter().map(|&(x, y)| Vec3::new(x, y, 0.3)).collect();
+            let got = separation_pushed(&etas).map(f64::to_bits);
+            let want = separation_by_nalgebra(&etas).map(f64::to_bits);
+            proptest::prop_assert_eq!(got, want);
+        }
+
         /// A boat's figures over a run of instants equal those of the run cut anywhere into
         /// blocks and merged in order (the pipeline's blocks): exactly for maxima, counts and
         /// the settling time, to rounding for the sums.

@@ -524,7 +524,7 @@ impl Env<'_> {
             let rows = (k - block.first_k) * n..(k - block.first_k + 1) * n;
             let t_s = k as f64 * self.dt_s;
             sink.acc
-                .push_swarm(t_s, block.heard[rows.clone()].iter().map(|h| h.eta));
+                .push_swarm(t_s, &block.heard[rows.clone()], |h| &h.eta);
             if k.is_multiple_of(sink.log_every) {
                 let eta_d = block.references[k - block.first_k].eta_d;
                 sink.trajectory.push(t_s, eta_d, &block.samples[rows]);
