@@ -1,11 +1,14 @@
 //! Transparent huge pages for the in-process trajectory log.
 //!
 //! The paper run logs 40,001 rows of six boats, 52 MB that the first stage writes while it
-//! steps. Each 4 KB page costs a page fault at its first write: about 13,000 faults, 35-45 ms of
-//! that stage's time on the 2-core machine of docs/performance.md, about a tenth of its share
-//! of the run. Where the kernel offers transparent huge pages on request
+//! steps. Each 4 KB page costs a page fault at its first write: about 13,000 faults. On the
+//! 2-core machine of docs/performance.md a loop first-touching 52 MB that way takes 45-52 ms.
+//! Where the kernel offers transparent huge pages on request
 //! (`/sys/kernel/mm/transparent_hugepage/enabled` is `always` or `madvise`), the log's buffers
-//! are advised `MADV_HUGEPAGE`, and they fault 2 MB at a time instead.
+//! are advised `MADV_HUGEPAGE`, and the whole 2 MB pages inside them fault 2 MB at a time. The
+//! buffers' ends outside whole 2 MB pages still fault 4 KB at a time: the paper run's log takes
+//! about 4,100 faults instead of 13,800, and its first stage's feeding went from 0.052 s to
+//! 0.034-0.042 s.
 
 /// Buffers smaller than this are left alone (a huge page is 2 MB; a smaller buffer holds none).
 pub const MIN_BYTES: usize = 4 << 20;

@@ -25,7 +25,7 @@
 //! on any recorded [`Trajectory`] (`flotilla demo` builds one from telemetry).
 
 pub mod cli;
-pub mod huge_pages;
+mod huge_pages;
 pub mod isa;
 pub mod metrics;
 pub mod pipeline;

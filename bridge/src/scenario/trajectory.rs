@@ -58,8 +58,8 @@ pub struct Trajectory {
 
 impl Trajectory {
     /// An empty trajectory with room for `capacity` samples per boat (no allocation until
-    /// then). The boats' buffers are advised huge pages ([`super::huge_pages`]): the paper
-    /// run's 52 MB then take about 100 page faults as they fill, not 13,000.
+    /// then). The boats' buffers are advised huge pages (`scenario::huge_pages`): the paper
+    /// run's 52 MB then take about 4,100 page faults as they fill, not 13,800.
     #[allow(clippy::too_many_arguments)]
     pub fn with_capacity(
         names: Vec<String>,
