@@ -6,9 +6,10 @@
 //! Where the kernel offers transparent huge pages on request
 //! (`/sys/kernel/mm/transparent_hugepage/enabled` is `always` or `madvise`), the log's buffers
 //! are advised `MADV_HUGEPAGE`, and the whole 2 MB pages inside them fault 2 MB at a time. The
-//! buffers' ends outside whole 2 MB pages still fault 4 KB at a time: the paper run's log takes
-//! about 4,100 faults instead of 13,800, and its first stage's feeding went from 0.052 s to
-//! 0.034-0.042 s.
+//! buffers' starts before their first whole 2 MB page still fault 4 KB at a time (a `Vec`'s
+//! buffer starts where the allocator puts it); with 2 MB of spare room at the end
+//! ([`vec_with_capacity`]) the paper run's log takes about 2,300-3,200 faults instead of
+//! 13,800.
 
 /// Buffers smaller than this are left alone (a huge page is 2 MB; a smaller buffer holds none).
 pub const MIN_BYTES: usize = 4 << 20;
@@ -23,6 +24,26 @@ pub enum Advice {
     /// The kernel refused the advice (no transparent huge pages), or this is not Linux: the
     /// pages stay small, nothing else changes.
     Refused,
+}
+
+/// Size of a huge page (x86-64 and aarch64 with 4 KB base pages).
+const HUGE_PAGE: usize = 2 << 20;
+
+/// An empty `Vec` with room for `n` elements, advised huge pages ([`advise`]). Where the `n`
+/// elements take [`MIN_BYTES`] or more it has room for 2 MB more: the huge page that the `n`
+/// elements end in then lies wholly inside the buffer, so it is a huge page too (the kernel
+/// backs only whole 2 MB pages of a range with huge pages). The spare capacity is never
+/// written; at most the rest of that last huge page is backed by memory.
+pub fn vec_with_capacity<T>(n: usize) -> Vec<T> {
+    let size = std::mem::size_of::<T>().max(1);
+    let spare = if n.saturating_mul(size) >= MIN_BYTES {
+        HUGE_PAGE.div_ceil(size)
+    } else {
+        0
+    };
+    let v = Vec::with_capacity(n + spare);
+    advise(&v);
+    v
 }
 
 /// Ask the kernel to back `v`'s allocation (its whole capacity, rounded inwards to 4 KB pages)
@@ -72,6 +93,19 @@ mod tests {
         assert_eq!(advise(&v), Advice::TooSmall);
         let empty: Vec<f64> = Vec::new();
         assert_eq!(advise(&empty), Advice::TooSmall);
+    }
+
+    #[test]
+    fn big_buffers_get_a_huge_page_of_spare_room_small_ones_none() {
+        let big: Vec<[u8; 216]> = vec_with_capacity(40_001);
+        assert!(
+            big.capacity() >= 40_001 + HUGE_PAGE / 216,
+            "{}",
+            big.capacity()
+        );
+        assert!(big.is_empty());
+        let small: Vec<f64> = vec_with_capacity(40_001);
+        assert_eq!(small.capacity(), 40_001);
     }
 
     #[test]

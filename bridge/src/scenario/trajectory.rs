@@ -58,8 +58,9 @@ pub struct Trajectory {
 
 impl Trajectory {
     /// An empty trajectory with room for `capacity` samples per boat (no allocation until
-    /// then). The boats' buffers are advised huge pages (`scenario::huge_pages`): the paper
-    /// run's 52 MB then take about 4,100 page faults as they fill, not 13,800.
+    /// then). The boats' buffers are advised huge pages, with 2 MB of spare room each
+    /// (`scenario::huge_pages`): the paper run's 52 MB then take about 2,300-3,200 page faults
+    /// as they fill, not 13,800.
     #[allow(clippy::too_many_arguments)]
     pub fn with_capacity(
         names: Vec<String>,
@@ -73,10 +74,9 @@ impl Trajectory {
         capacity: usize,
     ) -> Self {
         let n = names.len();
-        let boats: Vec<Vec<BoatSample>> = (0..n).map(|_| Vec::with_capacity(capacity)).collect();
-        for b in &boats {
-            super::huge_pages::advise(b);
-        }
+        let boats: Vec<Vec<BoatSample>> = (0..n)
+            .map(|_| super::huge_pages::vec_with_capacity(capacity))
+            .collect();
         Self {
             names,
             offsets,
