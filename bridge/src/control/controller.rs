@@ -740,6 +740,25 @@ impl Controller {
         }
         let tau = self.tau_applied;
         let minv_tau = self.mbar_inv.mul(&tau);
+        if n_sub == 1 {
+            // The plain discretisation (the loop's one pass, without its interpolation): the
+            // sub-step ends at this call and starts at the last (h_prev, wh_prev, tau_c_prev).
+            let h = self.h_prev;
+            let held = Held {
+                eta: end.eta,
+                rot: end.rot,
+                minv_tau,
+                minv_ads: self.mbar_inv.mul(&(tau - self.tau_c_prev)),
+                alpha: alpha_end,
+                h: &h,
+            };
+            debug_assert_eq!(self.wh_prev, wt_h(&self.states[old].w, &h));
+            let c0 = self.wh_prev;
+            self.rk4(&held, &c0, hs, old);
+            self.time_s += hs;
+            self.advance_history(end.eta);
+            return;
+        }
         let start = self.prev.unwrap_or(Sample {
             eta: *end.eta,
             eta_d: *end.eta_d,
@@ -834,7 +853,9 @@ impl Controller {
     fn advance_history(&mut self, eta: &Vec3) {
         let step = self.params.internal_step_s;
         // time_s >= 0: the cast truncates, which is floor here (and avoids a libm call).
-        let target = ((self.time_s / step) + 1e-6) as u64;
+        // Through i64: one instruction where u64 takes several, the same value below 2^63
+        // steps (NaN gives 0 either way).
+        let target = ((self.time_s / step) + 1e-6) as i64 as u64;
         if target <= self.grid_index {
             return;
         }
