@@ -273,7 +273,14 @@ pub struct MetricsAccumulator {
     last_t: f64,
     min_sep: Option<f64>,
     boats: Vec<BoatAcc>,
+    /// Per boat, its x and y at [`ROW_LANES`] instants ([`MetricsAccumulator::push_swarm_rows`]).
+    lanes_x: Vec<[f64; ROW_LANES]>,
+    lanes_y: Vec<[f64; ROW_LANES]>,
 }
+
+/// Instants whose separations [`MetricsAccumulator::push_swarm_rows`] works out side by side
+/// (one AVX2 register of f64).
+const ROW_LANES: usize = 4;
 
 impl MetricsAccumulator {
     /// For boats with these names and offsets, barrier widths and limits.
@@ -288,6 +295,8 @@ impl MetricsAccumulator {
             last_t: 0.0,
             min_sep: None,
             boats: vec![BoatAcc::new(); n],
+            lanes_x: vec![[0.0; ROW_LANES]; n],
+            lanes_y: vec![[0.0; ROW_LANES]; n],
         }
     }
 
@@ -310,27 +319,68 @@ impl MetricsAccumulator {
     /// Add one instant's swarm-wide figures only (the separation, from every boat's pose in
     /// order: `eta(&items[i])` is boat i's); the per-boat figures come separately, through
     /// [`MetricsAccumulator::merge_boat`].
+    ///
+    /// # Panics
+    /// If `items` does not hold one item per boat.
     pub fn push_swarm<T>(&mut self, time_s: f64, items: &[T], eta: impl Fn(&T) -> &Vec3) {
-        self.samples += 1;
-        self.last_t = time_s;
-        // The smallest squared distance, then one square root: sqrt is monotonic and correctly
-        // rounded, so this is the smallest of the distances bit for bit. `dx^2 + dy^2` is
-        // nalgebra's `norm_squared` of the difference (which adds it to zero: the same for a
-        // sum of squares), on plain floats. A pair with a non-finite pose gives NaN, which
-        // the comparison passes over; with no finite pair the instant adds nothing.
-        let mut min_sq = f64::INFINITY;
-        for (i, a) in items.iter().enumerate() {
-            let a = eta(a);
-            for b in &items[i + 1..] {
-                let b = eta(b);
-                let (dx, dy) = (a.x - b.x, a.y - b.y);
-                let d_sq = dx * dx + dy * dy;
-                // One comparison (NaN compares false), not `f64::min`'s NaN handling.
-                if d_sq < min_sq {
-                    min_sq = d_sq;
+        self.push_swarm_rows(time_s, 1, items, eta);
+    }
+
+    /// [`MetricsAccumulator::push_swarm`] for `rows` consecutive instants at once: `items`
+    /// holds one row of one item per boat for each instant, in order, and `last_time_s` is
+    /// the last one's time. The smallest squared distance over the instants' pairs, then one
+    /// square root: sqrt is monotonic and correctly rounded, so this is the smallest of the
+    /// distances bit for bit, and the smallest is exact whatever the order it is found in.
+    /// `dx^2 + dy^2` is nalgebra's `norm_squared` of the difference (which adds it to zero:
+    /// the same for a sum of squares), on plain floats. A pair with a non-finite pose gives
+    /// NaN, which the comparison passes over; with no finite pair the instants add nothing to
+    /// the separation. Four instants are taken side by side, so that each pair's distances
+    /// are one operation for all four.
+    ///
+    /// # Panics
+    /// If `items` does not hold `rows` rows of one item per boat.
+    pub fn push_swarm_rows<T>(
+        &mut self,
+        last_time_s: f64,
+        rows: usize,
+        items: &[T],
+        eta: impl Fn(&T) -> &Vec3,
+    ) {
+        let n = self.boats.len();
+        assert_eq!(items.len(), rows * n, "rows of one item per boat");
+        if rows == 0 {
+            return;
+        }
+        self.samples += rows;
+        self.last_t = last_time_s;
+        let mut min_sq = [f64::INFINITY; ROW_LANES];
+        for first in (0..rows).step_by(ROW_LANES) {
+            // Lanes past the last row repeat it (the smallest of the same values).
+            for l in 0..ROW_LANES {
+                let row = &items[(first + l).min(rows - 1) * n..][..n];
+                for ((x, y), it) in self.lanes_x.iter_mut().zip(&mut self.lanes_y).zip(row) {
+                    let e = eta(it);
+                    x[l] = e.x;
+                    y[l] = e.y;
+                }
+            }
+            for (i, (ax, ay)) in self.lanes_x.iter().zip(&self.lanes_y).enumerate() {
+                for (bx, by) in self.lanes_x[i + 1..].iter().zip(&self.lanes_y[i + 1..]) {
+                    for l in 0..ROW_LANES {
+                        let (dx, dy) = (ax[l] - bx[l], ay[l] - by[l]);
+                        let d_sq = dx * dx + dy * dy;
+                        // One comparison (NaN compares false), not `f64::min`'s NaN
+                        // handling.
+                        if d_sq < min_sq[l] {
+                            min_sq[l] = d_sq;
+                        }
+                    }
                 }
             }
         }
+        let min_sq = min_sq
+            .into_iter()
+            .fold(f64::INFINITY, |m, d| if d < m { d } else { m });
         if min_sq < f64::INFINITY {
             let d = min_sq.sqrt();
             self.min_sep = Some(self.min_sep.map_or(d, |m| m.min(d)));
@@ -710,7 +760,60 @@ mod tests {
         assert_eq!(separation_pushed(&[b, b]), Some(0.0));
     }
 
+    fn accumulator(n: usize) -> MetricsAccumulator {
+        MetricsAccumulator::new(
+            vec![String::new(); n],
+            vec![Vec3::zeros(); n],
+            Vec3::repeat(1.0),
+            Vec3::repeat(1.0),
+        )
+    }
+
+    #[test]
+    fn rows_of_separations_pass_over_non_finite_poses_and_need_two_boats() {
+        let nan = Vec3::new(f64::NAN, 0.0, 0.0);
+        let (a, b) = (Vec3::new(0.0, 0.0, 0.0), Vec3::new(3.0, 4.0, 1.0));
+        let mut acc = accumulator(2);
+        acc.push_swarm_rows(0.3, 3, &[nan, a, b, nan, nan, nan], |e| e);
+        assert_eq!((acc.min_sep, acc.samples, acc.last_t), (None, 3, 0.3));
+        acc.push_swarm_rows(0.5, 2, &[a, b, b, b], |e| e);
+        assert_eq!((acc.min_sep, acc.samples, acc.last_t), (Some(0.0), 5, 0.5));
+        acc.push_swarm_rows(0.9, 0, &[], |e| e);
+        assert_eq!((acc.samples, acc.last_t), (5, 0.5));
+        let mut one = accumulator(1);
+        one.push_swarm_rows(0.1, 2, &[a, b], |e| e);
+        assert_eq!((one.min_sep, one.samples), (None, 2));
+    }
+
     proptest::proptest! {
+        /// Rows of instants pushed at once give the figures of the instants pushed one by
+        /// one, bit for bit, NaN poses included.
+        #[test]
+        fn rows_of_separations_equal_instants_one_by_one(
+            n in 1usize..8,
+            xy in proptest::collection::vec((-1e4f64..1e4, -1e4f64..1e4, 0u8..40), 0..80),
+            cut in 0usize..12,
+        ) {
+            let mut etas: Vec<Vec3> = xy
+                .iter()
+                .map(|&(x, y, nan)| Vec3::new(if nan == 0 { f64::NAN } else { x }, y, 0.3))
+                .collect();
+            etas.truncate(etas.len() / n * n);
+            let rows = etas.len() / n;
+            let cut = cut.min(rows);
+            let (mut one, mut at_once) = (accumulator(n), accumulator(n));
+            for (k, row) in etas.chunks(n).enumerate() {
+                one.push_swarm(k as f64, row, |e| e);
+            }
+            at_once.push_swarm_rows(cut as f64 - 1.0, cut, &etas[..cut * n], |e| e);
+            at_once.push_swarm_rows(rows as f64 - 1.0, rows - cut, &etas[cut * n..], |e| e);
+            proptest::prop_assert_eq!(at_once.min_sep.map(f64::to_bits), one.min_sep.map(f64::to_bits));
+            proptest::prop_assert_eq!(at_once.samples, one.samples);
+            if rows > 0 {
+                proptest::prop_assert_eq!(at_once.last_t, one.last_t);
+            }
+        }
+
         /// The separation equals nalgebra's formula bit for bit, for any finite poses.
         #[test]
         fn separation_equals_nalgebras_formula_bit_for_bit(

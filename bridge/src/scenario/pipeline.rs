@@ -511,28 +511,35 @@ impl Env<'_> {
         }
     }
 
-    /// Feed a block that every stage has stepped to the sink: per step what needs every boat
-    /// at once (the separation, from the poses) and the log rows, up to the failed step if the
-    /// block has one; then the block's per-boat figures. True if the run ends with this block.
+    /// Feed a block that every stage has stepped to the sink: what needs every boat at once
+    /// (the separation, from the poses, over the block's steps at once) and the log rows, up
+    /// to the failed step if the block has one; then the block's per-boat figures. True if the
+    /// run ends with this block.
     fn feed(&self, block: &Block, sink: &mut Sink<'_>, ended: &mut Ended) -> bool {
         let n = self.n;
         let fed_to = match &block.stop {
             Some((ks, _)) => *ks,
             None => block.first_k + block.len,
         };
-        for k in block.first_k..fed_to {
-            let rows = (k - block.first_k) * n..(k - block.first_k + 1) * n;
-            let t_s = k as f64 * self.dt_s;
+        if fed_to > block.first_k {
+            let steps = fed_to - block.first_k;
+            let t_last = (fed_to - 1) as f64 * self.dt_s;
             sink.acc
-                .push_swarm(t_s, &block.heard[rows.clone()], |h| &h.eta);
-            if k.is_multiple_of(sink.log_every) {
-                let eta_d = block.references[k - block.first_k].eta_d;
-                sink.trajectory.push(t_s, eta_d, &block.samples[rows]);
-            }
-            if k.is_multiple_of(sink.bar_every) {
-                sink.bar.set_position(k as u64);
-            }
-            ended.k_done = k;
+                .push_swarm_rows(t_last, steps, &block.heard[..steps * n], |h| &h.eta);
+            ended.k_done = fed_to - 1;
+        }
+        // The logged and shown steps only (a division per block, not two per step).
+        let first_log = block.first_k.next_multiple_of(sink.log_every);
+        for k in (first_log..fed_to).step_by(sink.log_every) {
+            let s = k - block.first_k;
+            let eta_d = block.references[s].eta_d;
+            let t_s = k as f64 * self.dt_s;
+            sink.trajectory
+                .push(t_s, eta_d, &block.samples[s * n..(s + 1) * n]);
+        }
+        let first_bar = block.first_k.next_multiple_of(sink.bar_every);
+        for k in (first_bar..fed_to).step_by(sink.bar_every) {
+            sink.bar.set_position(k as u64);
         }
         self.add_figures(block, sink.acc);
         if let Some((k, e)) = &block.stop {
