@@ -109,11 +109,11 @@ pub enum ControlError {
         what: &'static str,
     },
     /// |z1_l| reached k_b_l: the barrier law is undefined there.
-    #[error("barrier broken on axis {axis}: |z1| = {z1} >= k_b = {k_b}")]
+    #[error("barrier broken on axis {axis}: |z1| = {} >= k_b = {k_b}", .z1.abs())]
     BarrierBroken {
         /// 0-based axis (0 x, 1 y, 2 heading).
         axis: usize,
-        /// The error z1_l.
+        /// The error z1_l, with its sign (the message gives |z1_l|).
         z1: f64,
         /// Its bound k_b_l.
         k_b: f64,
@@ -1412,6 +1412,13 @@ mod tests {
             .step(&Vec3::new(0.0, -0.7, 0.0), &[], &r, 0.001)
             .unwrap_err();
         assert!(matches!(err, ControlError::BarrierBroken { axis: 1, .. }));
+        // The message gives the magnitude; the field keeps the sign.
+        assert!(matches!(err, ControlError::BarrierBroken { z1, .. } if z1 < 0.0));
+        assert!(
+            err.to_string()
+                .starts_with("barrier broken on axis 1: |z1| = 0."),
+            "{err}"
+        );
         // Back inside: the law works again and the output is finite.
         let out = c.step(&Vec3::new(0.05, 0.0, 0.0), &[], &r, 0.001).unwrap();
         assert!(out.tau.iter().all(|x| x.is_finite()));
